@@ -55,6 +55,50 @@ def cmd_envs(args) -> int:
     return 0
 
 
+def _parse_overrides(items: list[str] | None) -> dict:
+    """``--set key=value`` pairs; values parsed as JSON where possible (numbers, true/false)."""
+    import json
+
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise TcmrlError(f"--set expects key=value, got '{item}'")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
+
+
+def cmd_collect(args) -> int:
+    from tcmrl.data import collect, load
+    from tcmrl.data.info import format_summary, summary
+
+    t0 = time.time()
+    path = collect(args.family, args.profile, out_dir=args.out, progress=not args.quiet,
+                   **_parse_overrides(args.set))
+    print(format_summary(summary(load(path))))
+    print(f"wrote {path} ({time.time() - t0:.1f} s in this call)")
+    return 0
+
+
+def cmd_data(args) -> int:
+    import json
+
+    from tcmrl.data import load
+    from tcmrl.data.info import export_minari, format_summary, summary
+
+    ds = load(args.file, verify=not getattr(args, "no_verify", False))
+    if args.data_command == "info":
+        s = summary(ds)
+        print(json.dumps(s, indent=1) if args.json else format_summary(s))
+    elif args.data_command == "export-minari":
+        ids = export_minari(ds, args.out, tasks=args.task)
+        print(f"wrote {len(ids)} Minari datasets under {args.out} (e.g. {ids[0]})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcmrl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=_version())
@@ -65,6 +109,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0, help="task seed (default 0)")
     e.add_argument("--seconds", type=float, default=0.5, help="time spent measuring each speed")
     e.set_defaults(func=cmd_envs)
+
+    c = sub.add_parser("collect", help="generate an offline dataset (behaviour SAC + rollouts); resumable")
+    c.add_argument("--family", required=True)
+    c.add_argument("--profile", default=None, help="paper | fast | quick (default: paper for point "
+                   "robots, fast for MuJoCo)")
+    c.add_argument("--out", default="datasets", help="output directory (default: datasets)")
+    c.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a CollectConfig field")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_collect)
+
+    d = sub.add_parser("data", help="inspect or export a dataset file")
+    dsub = d.add_subparsers(dest="data_command", required=True, metavar="DATA_COMMAND")
+    di = dsub.add_parser("info", help="summary: tasks, trajectories, returns vs the paper's Table 9")
+    di.add_argument("file")
+    di.add_argument("--json", action="store_true")
+    di.add_argument("--no-verify", action="store_true", help="skip the checksum check")
+    dm = dsub.add_parser("export-minari", help="one Minari dataset per task")
+    dm.add_argument("file")
+    dm.add_argument("--out", required=True, help="directory for the Minari datasets")
+    dm.add_argument("--task", type=int, action="append", help="only this task id (repeatable)")
+    d.set_defaults(func=cmd_data)
 
     for register in _LATER_COMMANDS:
         register(sub)

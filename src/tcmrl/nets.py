@@ -1,0 +1,77 @@
+"""Network building blocks shared by the behaviour agents, the backbone and the methods.
+
+``EnsembleLinear`` holds E independent layers as one stacked weight so that E networks (one per
+task, or the twin critics) run as a single batched matrix multiply (``torch.baddbmm``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float | None = None) -> nn.Sequential:
+    """``n_hidden`` ReLU layers of width ``hidden`` then a linear output layer."""
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(n_hidden):
+        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    last = nn.Linear(d, out_dim)
+    if out_scale is not None:  # small last layer: outputs start near zero (as rlkit's init_w=3e-3)
+        nn.init.uniform_(last.weight, -out_scale, out_scale)
+        nn.init.uniform_(last.bias, -out_scale, out_scale)
+    layers.append(last)
+    return nn.Sequential(*layers)
+
+
+class EnsembleLinear(nn.Module):
+    """E independent affine maps: input (E, N, in) -> (E, N, out)."""
+
+    def __init__(self, n_members: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n_members, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(n_members, 1, out_dim))
+        bound = 1.0 / math.sqrt(in_dim)  # nn.Linear's default init, member by member
+        nn.init.uniform_(self.weight, -bound, bound)
+        nn.init.uniform_(self.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def ensemble_mlp(n_members: int, in_dim: int, out_dim: int, hidden: int, n_hidden: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = in_dim
+    for _ in range(n_hidden):
+        layers += [EnsembleLinear(n_members, d, hidden), nn.ReLU()]
+        d = hidden
+    layers.append(EnsembleLinear(n_members, d, out_dim))
+    return nn.Sequential(*layers)
+
+
+def tanh_gaussian(mean: torch.Tensor, log_std: torch.Tensor, deterministic: bool = False,
+                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Sample a = tanh(u), u ~ N(mean, std); return (a, log pi(a)) with the tanh change of variables."""
+    log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    std = log_std.exp()
+    if deterministic:
+        u = mean
+    else:
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype, device=mean.device)
+        u = mean + std * noise
+    # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in the stable softplus form.
+    normal_logp = (-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    correction = (2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))).sum(-1)
+    return torch.tanh(u), normal_logp - correction
+
+
+def polyak_(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau source, in place."""
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters()):
+            t.lerp_(s, tau)

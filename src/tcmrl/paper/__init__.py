@@ -1,0 +1,29 @@
+"""The paper's reported numbers (TCMRL, ICLR 2026 submission), as shipped CSV files.
+
+These are the paper's facts, to print next to ours; nothing here is measured by tcmrl.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+
+_DIR = os.path.dirname(__file__)
+
+
+def _rows(name: str) -> list[dict]:
+    with open(os.path.join(_DIR, name)) as fh:
+        return list(csv.DictReader(line for line in fh if not line.startswith("#")))
+
+
+def table9_dataset_returns() -> dict[str, float]:
+    return {r["family"]: float(r["dataset_return"]) for r in _rows("table9-dataset-returns.csv")}
+
+
+def table2_returns() -> list[dict]:
+    """Rows: family, split (ood/id), method, mean, ci95."""
+    return [{**r, "mean": float(r["mean"]), "ci95": float(r["ci95"])} for r in _rows("table2-returns.csv")]
+
+
+def table1_context_metrics() -> list[dict]:
+    return _rows("table1-context-metrics.csv")

@@ -1,0 +1,244 @@
+"""Offline datasets: collection, storage round-trip, resume after a kill, validation, sampling."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from tcmrl.data import TaskData, collect, load, make_config, save
+from tcmrl.data.storage import Dataset
+from tcmrl.errors import ConfigError, DataError
+
+TINY = dict(total_steps=400, random_steps=200, update_after=100, checkpoint_every=100, keep_from=200,
+            keep_to=400, n_traj=2, hidden=16, batch_size=32)
+
+
+@pytest.fixture(scope="module")
+def quick_file(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    return collect("sparse-point-robot", "quick", out_dir=str(out), progress=False, **TINY)
+
+
+def test_collect_writes_complete_dataset(quick_file):
+    ds = load(quick_file, family="sparse-point-robot")
+    tr = ds.trajectories
+    n_ckpt = len(range(200, 401, 100))
+    assert ds.n_trajectories == 100 * n_ckpt * 2
+    assert sorted(np.unique(tr["checkpoint_id"]).tolist()) == [200, 300, 400]
+    assert np.bincount(tr["task_id"]).tolist() == [n_ckpt * 2] * 100  # train AND test tasks
+    assert ds.is_test.sum() == 20 and ds.has_dense_rewards
+    assert np.all(tr["lengths"] == 20) and np.all(tr["truncated"][:, -1]) and not tr["terminated"].any()
+    # Stored transitions are consistent with the environment: s' = s + 0.1 a, next obs chains on.
+    np.testing.assert_allclose(tr["next_observations"], tr["observations"] + 0.1 * tr["actions"], atol=1e-5)
+    np.testing.assert_allclose(tr["observations"][:, 1:], tr["next_observations"][:, :-1])
+    # Sparse and dense rewards recomputed from the stored states and the task's goal.
+    goal = ds.task_params["goal"][tr["task_id"]][:, None, :]
+    d = np.linalg.norm(tr["next_observations"] - goal, axis=-1)
+    np.testing.assert_allclose(tr["dense_rewards"], -d, atol=1e-5)
+    np.testing.assert_allclose(tr["rewards"], np.where(d <= 0.2, 1 - d / 0.2, 0), atol=1e-5)
+    assert ds.config["n_traj"] == 2 and ds.split["test_tasks"] == np.flatnonzero(ds.is_test).tolist()
+
+
+def test_collect_is_deterministic_and_seed_matters(tmp_path, quick_file):
+    again = collect("sparse-point-robot", "quick", out_dir=str(tmp_path / "a"), progress=False, **TINY)
+    other = collect("sparse-point-robot", "quick", out_dir=str(tmp_path / "b"), progress=False, seed=1, **TINY)
+    a, b, c = load(quick_file), load(again), load(other)
+    for k in a.trajectories:
+        np.testing.assert_array_equal(a.trajectories[k], b.trajectories[k], err_msg=k)
+    assert not np.array_equal(a.trajectories["actions"], c.trajectories["actions"])
+
+
+def test_collect_again_is_a_no_op_and_config_mismatch_is_refused(quick_file):
+    out = os.path.dirname(quick_file)
+    before = os.stat(quick_file).st_mtime_ns
+    assert collect("sparse-point-robot", "quick", out_dir=out, progress=False, **TINY) == quick_file
+    assert os.stat(quick_file).st_mtime_ns == before
+    with pytest.raises(ConfigError, match="different config"):
+        collect("sparse-point-robot", "quick", out_dir=out, progress=False, **{**TINY, "n_traj": 3})
+
+
+def test_behaviour_improves_along_checkpoints(tmp_path):
+    path = collect("point-robot", "quick", out_dir=str(tmp_path), progress=False)
+    ds = load(path)
+    ret, ck = ds.returns(), ds.trajectories["checkpoint_id"]
+    first, last = ret[ck == ck.min()].mean(), ret[ck == ck.max()].mean()
+    assert last > first + 0.5, (first, last)  # mixed-quality data along a learning curve
+
+
+def test_resume_after_kill_gives_identical_data(tmp_path):
+    args = ["--family", "point-robot", "--profile", "quick", "--quiet", "--set", "tasks_per_chunk=20",
+            "--set", "total_steps=600", "--set", "keep_from=200", "--set", "keep_to=600", "--set", "n_traj=2"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    ref_dir, kill_dir = tmp_path / "ref", tmp_path / "kill"
+    cmd = [sys.executable, "-m", "tcmrl.cli", "collect", *args]
+    subprocess.run([*cmd, "--out", str(ref_dir)], check=True, env=env, capture_output=True)
+    proc = subprocess.Popen([*cmd, "--out", str(kill_dir)], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    parts = kill_dir / ".point-robot-quick.parts"
+    deadline = time.time() + 120
+    # Kill once the first chunk is finished and the second has a mid-chunk learner state.
+    while time.time() < deadline and not ((parts / "chunk000.h5").exists() and (parts / "chunk001.state.pt").exists()):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (parts / "chunk000.h5").exists() and not (kill_dir / "point-robot-quick.h5").exists()
+    r = subprocess.run([*cmd, "--out", str(kill_dir)], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    a, b = load(str(ref_dir / "point-robot-quick.h5")), load(str(kill_dir / "point-robot-quick.h5"))
+    for k in a.trajectories:
+        np.testing.assert_array_equal(a.trajectories[k], b.trajectories[k], err_msg=k)
+    assert not parts.exists()
+
+
+# -- validation ---------------------------------------------------------------------------------
+
+
+def _copy(ds: Dataset, **traj_changes) -> Dataset:
+    tr = {k: v.copy() for k, v in ds.trajectories.items()}
+    tr.update(traj_changes)
+    return Dataset(ds.family, ds.profile, ds.obs_dim, ds.act_dim, ds.horizon,
+                   {k: v.copy() for k, v in ds.task_params.items()}, ds.is_test.copy(), tr, ds.config,
+                   ds.split, ds.seeds, dict(ds.meta))
+
+
+def test_round_trip(tmp_path, quick_file):
+    ds = load(quick_file)
+    p = str(tmp_path / "copy.h5")
+    save(ds, p)
+    back = load(p)
+    for k in ds.trajectories:
+        np.testing.assert_array_equal(ds.trajectories[k], back.trajectories[k])
+    for k in ds.task_params:
+        np.testing.assert_array_equal(ds.task_params[k], back.task_params[k])
+    assert back.config == ds.config and back.split == ds.split and back.family == ds.family
+
+
+def test_bad_files_give_clear_errors(tmp_path, quick_file):
+    ds = load(quick_file)
+    with pytest.raises(DataError, match="no such dataset file"):
+        load(str(tmp_path / "missing.h5"))
+    trunc = tmp_path / "trunc.h5"
+    trunc.write_bytes(open(quick_file, "rb").read()[:5000])
+    with pytest.raises(DataError, match=r"trunc\.h5: not a readable HDF5 file"):
+        load(str(trunc))
+    with pytest.raises(DataError, match="attribute 'family' is 'sparse-point-robot', expected 'point-robot'"):
+        load(quick_file, family="point-robot")
+    p = str(tmp_path / "v.h5")
+    save(ds, p)
+    with h5py.File(p, "a") as f:
+        f.attrs["schema_version"] = 99
+    with pytest.raises(DataError, match="'schema_version' is 99"):
+        load(p)
+    save(ds, p)
+    with h5py.File(p, "a") as f:  # flip data without updating the checksum
+        f["trajectories/rewards"][0, 0] += 1.0
+    with pytest.raises(DataError, match="'trajectories/rewards' fails its checksum"):
+        load(p)
+    obs = ds.trajectories["observations"].copy()
+    obs[3, 4, 0] = np.nan
+    with pytest.raises(DataError, match="'trajectories/observations' contains NaN"):
+        save(_copy(ds, observations=obs), p)
+    with pytest.raises(DataError, match=r"'trajectories/actions' has shape \(\d+, 20, 3\)"):
+        save(_copy(ds, actions=np.zeros((ds.n_trajectories, 20, 3), np.float32)), p)
+    keep = ds.trajectories["task_id"] != 7
+    sub = {k: v[keep] for k, v in ds.trajectories.items()}
+    with pytest.raises(DataError, match=r"no trajectories for tasks \[7\]"):
+        save(_copy(ds, **sub), p)
+    with h5py.File(p, "a") as f:
+        del f["trajectories/actions"]
+    with pytest.raises(DataError, match="missing field 'trajectories/actions'"):
+        load(p)
+
+
+def test_failed_write_leaves_existing_file_intact(tmp_path, quick_file):
+    ds = load(quick_file)
+    p = str(tmp_path / "keep.h5")
+    save(ds, p)
+    before = open(p, "rb").read()
+    acts = ds.trajectories["actions"].copy()
+    acts[0, 0, 0] = np.inf
+    with pytest.raises(DataError):
+        save(_copy(ds, actions=acts), p)
+    assert open(p, "rb").read() == before and os.listdir(tmp_path) == ["keep.h5"]
+
+
+def test_cli_bad_input_exit_2(tmp_path, capsys):
+    from tcmrl.cli import main
+
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5 at all")
+    assert main(["data", "info", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.h5: not a readable HDF5 file" in err[0]
+    assert main(["collect", "--family", "point-robot", "--profile", "huge", "--out", str(tmp_path)]) == 2
+    assert "unknown profile 'huge'" in capsys.readouterr().err
+    assert main(["collect", "--family", "point-robot", "--set", "nope=1", "--out", str(tmp_path)]) == 2
+    assert "unknown collect config field(s) ['nope']" in capsys.readouterr().err
+
+
+def test_profiles_are_visible_configs():
+    paper = make_config("cheetah-vel", "paper")
+    assert (paper.total_steps, paper.random_steps, paper.checkpoint_every, paper.n_traj) == (1_000_000, 50_000,
+                                                                                              50_000, 50)
+    assert paper.kept_checkpoints()[0] == 100_000 and paper.kept_checkpoints()[-1] == 950_000
+    pr = make_config("point-robot")
+    assert pr.profile == "paper" and pr.kept_checkpoints() == list(range(2200, 4801, 200))
+    assert make_config("cheetah-vel").profile == "fast" and make_config("cheetah-vel").mode == "conditioned"
+
+
+def test_info_and_minari_export(tmp_path, quick_file):
+    from tcmrl.data.info import export_minari, format_summary, summary
+
+    s = summary(load(quick_file))
+    assert s["tasks"] == {"train": 80, "test": 20} and s["paper_table9_avg_return"] == 7.24
+    assert set(s["avg_return_per_checkpoint"]) == {200, 300, 400}
+    assert "paper Table 9: 7.24" in format_summary(s)
+    minari = pytest.importorskip("minari")
+    ids = export_minari(load(quick_file), str(tmp_path / "m"), tasks=[4])
+    md = minari.load_dataset(ids[0])
+    assert md.total_episodes == 6 and md.total_steps == 120
+    assert "goal" in md.storage.metadata["task_params"]
+
+
+# -- sampler ---------------------------------------------------------------------------------------
+
+
+def test_sampler_shapes_and_validity(quick_file):
+    ds = load(quick_file)
+    data = TaskData.from_dataset(ds, split="train")
+    assert data.n_tasks == 80 and set(data.task_ids.tolist()) == set(ds.task_ids("train").tolist())
+    g = torch.Generator().manual_seed(0)
+    rows = torch.tensor([0, 5, 7, 5])
+    tr = data.sample_transitions(rows, 256, g)
+    assert tr["obs"].shape == (4, 256, 2) and tr["act"].shape == (4, 256, 2) and tr["rew"].shape == (4, 256, 1)
+    # Every sampled transition belongs to the right task: recompute its dense reward from the goal.
+    goal = torch.as_tensor(ds.task_params["goal"][data.task_ids[rows.numpy()]], dtype=torch.float32)
+    d = (tr["next_obs"] - goal[:, None]).norm(dim=-1)
+    torch.testing.assert_close(tr["rew"][..., 0], -d, atol=1e-5, rtol=0)
+    torch.testing.assert_close(tr["ctx_rew"][..., 0], torch.where(d <= 0.2, 1 - d / 0.2, 0), atol=1e-5, rtol=0)
+    w = data.sample_windows(rows, 3, 8, g)
+    assert w["obs"].shape == (4, 3, 8, 2) and w["mask"].all()
+    torch.testing.assert_close(w["obs"][:, :, 1:], w["next_obs"][:, :, :-1])  # consecutive steps
+    whole = data.sample_windows(rows, 2, None, g)
+    assert whole["obs"].shape == (4, 2, 20, 2)
+    assert torch.all(whole["obs"][:, :, 0] == 0)  # whole trajectories start at the origin
+
+
+def test_windows_mask_short_trajectories(tmp_path):
+    path = collect("hopper-rand-params", "quick", out_dir=str(tmp_path), progress=False,
+                   total_steps=300, random_steps=300, update_after=300, checkpoint_every=100, keep_from=300,
+                   keep_to=300, n_traj=1, hidden=8)
+    ds = load(path)
+    lengths = ds.trajectories["lengths"]
+    assert lengths.min() < 200  # random hoppers fall
+    data = TaskData.from_dataset(ds, split="all")
+    w = data.sample_windows(torch.arange(data.n_tasks), 1, 200)
+    np.testing.assert_array_equal(w["mask"].sum(-1)[:, 0].numpy(), data.lengths[:, 0].numpy())
+    tr = data.sample_transitions(torch.arange(data.n_tasks), 64)
+    assert torch.all(tr["obs"].abs().sum(-1) > 0)  # never the zero padding
