@@ -213,12 +213,12 @@ def test_sampler_shapes_and_validity(quick_file):
     ds = load(quick_file)
     data = TaskData.from_dataset(ds, split="train")
     assert data.n_tasks == 80 and set(data.task_ids.tolist()) == set(ds.task_ids("train").tolist())
-    g = torch.Generator().manual_seed(0)
-    rows = torch.tensor([0, 5, 7, 5])
+    g = np.random.default_rng(0)
+    rows = np.array([0, 5, 7, 5])
     tr = data.sample_transitions(rows, 256, g)
     assert tr["obs"].shape == (4, 256, 2) and tr["act"].shape == (4, 256, 2) and tr["rew"].shape == (4, 256, 1)
     # Every sampled transition belongs to the right task: recompute its dense reward from the goal.
-    goal = torch.as_tensor(ds.task_params["goal"][data.task_ids[rows.numpy()]], dtype=torch.float32)
+    goal = torch.as_tensor(ds.task_params["goal"][data.task_ids[rows]], dtype=torch.float32)
     d = (tr["next_obs"] - goal[:, None]).norm(dim=-1)
     torch.testing.assert_close(tr["rew"][..., 0], -d, atol=1e-5, rtol=0)
     torch.testing.assert_close(tr["ctx_rew"][..., 0], torch.where(d <= 0.2, 1 - d / 0.2, 0), atol=1e-5, rtol=0)
@@ -238,7 +238,8 @@ def test_windows_mask_short_trajectories(tmp_path):
     lengths = ds.trajectories["lengths"]
     assert lengths.min() < 200  # random hoppers fall
     data = TaskData.from_dataset(ds, split="all")
-    w = data.sample_windows(torch.arange(data.n_tasks), 1, 200)
-    np.testing.assert_array_equal(w["mask"].sum(-1)[:, 0].numpy(), data.lengths[:, 0].numpy())
-    tr = data.sample_transitions(torch.arange(data.n_tasks), 64)
+    g = np.random.default_rng(0)
+    w = data.sample_windows(np.arange(data.n_tasks), 1, 200, g)
+    np.testing.assert_array_equal(w["mask"].sum(-1)[:, 0].numpy(), data.lengths[:, 0])
+    tr = data.sample_transitions(np.arange(data.n_tasks), 64, g)
     assert torch.all(tr["obs"].abs().sum(-1) > 0)  # never the zero padding
