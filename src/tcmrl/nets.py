@@ -75,3 +75,23 @@ def polyak_(target: nn.Module, source: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for t, s in zip(target.parameters(), source.parameters()):
             t.lerp_(s, tau)
+
+
+class ContextEncoder(nn.Module):
+    """e(h^t): one MLP applied to every transition h^t = (s, a, r, s'), giving c^t (paper Eq. 1).
+
+    The context of a set of transitions is the (masked) mean of their c^t.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int):
+        super().__init__()
+        self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden)
+
+    def forward(self, obs, act, rew, next_obs) -> torch.Tensor:
+        return self.net(torch.cat([obs, act, rew, next_obs], -1))
+
+    @staticmethod
+    def aggregate(c_t: torch.Tensor, mask: torch.Tensor, dims) -> torch.Tensor:
+        """Masked mean of c^t over ``dims`` (mask is boolean, same leading shape as c_t)."""
+        m = mask.unsqueeze(-1).to(c_t.dtype)
+        return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)

@@ -1,0 +1,152 @@
+"""Typed training configuration, with the per-family defaults in one visible table (SPEC §3-§5).
+
+``make_train_config(family, method, **overrides)`` = dataclass defaults <- FAMILY_DEFAULTS[family]
+<- PRESETS[preset] <- overrides. Every run saves the exact resolved config as ``config.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+
+from tcmrl.errors import ConfigError
+
+
+@dataclass
+class TrainConfig:
+    # -- what -------------------------------------------------------------------------------
+    family: str = "point-robot"
+    method: str = "tcmrl"  # registered name: tcmrl | focal
+    data: str = ""  # dataset file (tcmrl collect)
+    seed: int = 0
+    steps: int = 50_000  # gradient steps (paper: 50k point robot, 40k cheetah, 100k most, 200k ant)
+    preset: str = ""  # name in PRESETS applied before overrides ("" = none)
+    # -- meta-batch (Algorithm 1) -------------------------------------------------------------
+    meta_batch: int = 16  # B distinct training tasks per step
+    rl_batch: int = 256  # transitions per task for the actor-critic
+    n_ctx_traj: int = 2  # context (sub)trajectories per task (2: every label case of L_Cm occurs)
+    ctx_len: int = 0  # T_ctx: window length cut from trajectories; 0 = whole trajectories (H)
+    ctx_concat: int = 0  # whole trajectories chained per context sequence; 0 = auto (enough for K > H)
+    # -- networks -------------------------------------------------------------------------------
+    hidden: int = 256
+    n_hidden: int = 3
+    latent: int = 20
+    # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
+    lr: float = 3e-4
+    gamma: float = 0.99
+    reward_scale: float = 5.0
+    tau: float = 0.005
+    policy_reg: float = 1e-3  # 1e-3 (mean^2 + log_std^2)
+    brac: bool = True
+    alpha_init: float = 50.0
+    alpha_max: float = 2000.0
+    alpha_lr: float = 1e-3
+    target_divergence: float = 0.05
+    dual_iters: int = 3  # c_iter
+    dual_lr: float = 1e-4
+    dual_gp: float = 5.0  # gradient-penalty weight of the dual critic (BRAC)
+    train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not
+    # -- context objectives (SPEC §4) ------------------------------------------------------
+    w_r: float = 1.0
+    w_s: float = 1.0
+    w_dm: float = 1.0  # FOCAL's distance-metric loss (Eq. 20)
+    w_cm: float = 1.0  # characteristic metric (Eq. 5-9)
+    w_cycl: float = 1.0  # cyclic interrelation (Eq. 10-15)
+    use_for: bool = True
+    use_back: bool = True
+    use_inv: bool = True
+    K: int = 16  # subtrajectory length of L_Cycl (Table 4)
+    cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
+    cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
+    cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
+    dm_zeta: float = 1.0
+    dm_eps: float = 0.1
+    # -- meta-testing (Algorithm 2, SPEC §5) -------------------------------------------------
+    eval_every: int = 5_000  # gradient steps between evaluations during training (0 = never)
+    adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
+    explore_steps: int = -1  # t_r random-action steps at the start of each task; -1 = one horizon
+    # -- bookkeeping -------------------------------------------------------------------------
+    log_every: int = 100
+    checkpoint_every: int = 2_000
+    torch_threads: int = 0  # 0 = torch default
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
+
+
+# Per-family defaults (SPEC §3; K from the paper's Appendix H.2; steps from H.2).
+FAMILY_DEFAULTS: dict[str, dict] = {
+    "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=16, steps=50_000),
+    "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
+    "point-robot-wind": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
+    "cheetah-vel": dict(alpha_init=50.0, alpha_max=2000.0, K=32, steps=40_000),
+    "hopper-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=64, steps=100_000),
+    "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=8, latent=40, steps=100_000),
+    "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, K=32, steps=200_000),
+    "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, K=4, steps=100_000),
+}
+
+# Named presets. ``peer-equivalent``: the per-step computation of the field's public TCMRL code at
+# its point-robot defaults (meta-batch 16, 256 RL and ~1024 context transitions per task, 3x256
+# nets, latent 20, a dual critic trained 3x per step although BRAC is off), for speed comparisons.
+PRESETS: dict[str, dict] = {
+    "peer-equivalent": dict(meta_batch=16, rl_batch=256, ctx_len=0, n_ctx_traj=51, hidden=256, n_hidden=3,
+                            latent=20, dual_iters=3, train_dual_without_brac=True),
+    "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, cm_anchor=8, eval_every=0,
+                 log_every=10, checkpoint_every=50),
+}
+
+# Ablations of Table 3 as named variants (config switches).
+VARIANTS: dict[str, dict] = {
+    "full": {},
+    "no-cm": dict(w_cm=0.0),
+    "no-cycl": dict(w_cycl=0.0),
+    "no-for": dict(use_for=False),
+    "no-back": dict(use_back=False),
+    "no-inv": dict(use_inv=False),
+    "only-for": dict(use_back=False, use_inv=False),
+    "only-back": dict(use_for=False, use_inv=False),
+    "only-inv": dict(use_for=False, use_back=False),
+}
+
+
+def make_train_config(family: str, method: str = "tcmrl", preset: str = "", variant: str = "full",
+                      **overrides) -> TrainConfig:
+    if family not in FAMILY_DEFAULTS:
+        raise ConfigError(f"unknown family '{family}' (choose from {', '.join(FAMILY_DEFAULTS)})")
+    if preset and preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
+    if variant not in VARIANTS:
+        raise ConfigError(f"unknown variant '{variant}' (choose from {', '.join(VARIANTS)})")
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    bad = sorted(set(overrides) - names)
+    if bad:
+        raise ConfigError(f"unknown train config field(s) {bad}")
+    values = {**FAMILY_DEFAULTS[family], **(PRESETS[preset] if preset else {}), **VARIANTS[variant], **overrides}
+    cfg = TrainConfig(family=family, method=method, preset=preset, **values)
+    check(cfg)
+    return cfg
+
+
+def check(cfg: TrainConfig) -> None:
+    if cfg.K < 2:
+        raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
+    for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
+        if getattr(cfg, k) < 1:
+            raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
+
+
+def load_config(path: str) -> TrainConfig:
+    try:
+        with open(path) as fh:
+            raw = json.load(fh)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read config ({e})") from None
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    bad = sorted(set(raw) - names)
+    if bad:
+        raise ConfigError(f"{path}: unknown config field(s) {bad}")
+    cfg = TrainConfig(**raw)
+    check(cfg)
+    return cfg

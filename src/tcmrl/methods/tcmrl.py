@@ -1,0 +1,192 @@
+"""TCMRL: task characteristic contexts (the paper's method), as context objectives over the backbone.
+
+Total encoder loss (paper Sec. 4, SPEC §4):
+    L = w_r L_r + w_s L_s + w_dm L_Dm + w_cm L_Cm + w_cycl (L_For + L_Back + L_Inv)
+
+* Estimators (Eq. 2): r̂(s, a, c) and ŝ(s, a, c) (ŝ predicts s' - s internally). Each sequence
+  context c_{i,j} predicts the transitions of the *next* sequence j+1 of the same task (the primed
+  h'_i of Eq. 2: same task, other data), trained end to end into the encoder.
+* Characteristic metric (Eq. 5-9): for context pairs (c_i, c_j) and an anchor task k,
+      d_Cm(c_i, c_j) = mean_t |r̂(s_k, a_k, c_i) - r̂(s_k, a_k, c_j)| + ||ŝ(s_k, a_k, c_i) - ŝ(s_k, a_k, c_j)||_2
+  (the ground truth of Eq. 5-7 cancels), d = ||c_i - c_j||_2 (Eq. 8), L_Cm = mean (d_Cm^2 - d^2)^2 (Eq. 9).
+  Pairs are drawn so that the label cases i=j=k, two equal, all distinct each make up ~1/3.
+* Cyclic interrelation (Eq. 10-15) on per-transition contexts c^t, for every window start t:
+      forward   prior mean(c^t .. c^{t+K-2}),   target c^{t+K-1}   (InfoNCE over tasks, score m W c)
+      backward  prior mean(c^{t+1} .. c^{t+K-1}), target c^t
+      inverse   Inv(c^t, c^{t+K-1}) regresses mean(c^{t+1} .. c^{t+K-2})   (zero for K = 2)
+  Window means come from prefix sums; all windows and tasks are computed at once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from tcmrl.methods.base import ContextBatch, ContextMethod, register
+from tcmrl.methods.focal import distance_metric_loss
+from tcmrl.nets import mlp
+
+CASES = ("all_equal", "two_equal", "all_distinct")
+
+
+# -- L_r, L_s (Eq. 2) ----------------------------------------------------------------------------
+
+
+def estimator_losses(r_est, s_est, c_seq, ctx, mask) -> tuple[torch.Tensor, torch.Tensor]:
+    """Context j of each task predicts the transitions of sequence j+1 (mod J) of that task."""
+    tgt = {k: torch.roll(ctx[k], shifts=-1, dims=1) for k in ("obs", "act", "ctx_rew", "next_obs")}
+    m = torch.roll(mask, shifts=-1, dims=1).float()
+    c = c_seq[:, :, None, :].expand(*tgt["obs"].shape[:3], c_seq.shape[-1])
+    x = torch.cat([tgt["obs"], tgt["act"], c], -1)
+    r_hat = r_est(x)
+    s_hat = tgt["obs"] + s_est(x)
+    denom = m.sum().clamp(min=1)
+    l_r = (((r_hat - tgt["ctx_rew"]) ** 2).squeeze(-1) * m).sum() / denom
+    l_s = (((s_hat - tgt["next_obs"]) ** 2).mean(-1) * m).sum() / denom
+    return l_r, l_s
+
+
+# -- L_Cm (Eq. 5-9) --------------------------------------------------------------------------
+
+
+def draw_cm_triples(n_tasks: int, per_task: int, n_pairs: int, rng: np.random.Generator):
+    """Context pairs (i, j) and anchor tasks k with the three label cases in roughly equal shares.
+
+    Contexts are indexed task * per_task + slot. Returns (i, j, k, case) arrays of length n_pairs;
+    ``case`` is the realised label case (0 all equal, 1 two equal, 2 all distinct). With fewer than 3
+    tasks the impossible cases are replaced by possible ones.
+    """
+    B, J, P = n_tasks, per_task, n_pairs
+    a = rng.integers(B * J, size=P)
+    ta, ja = a // J, a % J
+    case = np.arange(P) % 3
+    if B == 1:
+        case[:] = 0
+    elif B == 2:
+        case[case == 2] = 1
+    sub = rng.integers(3, size=P)  # case 1: 0 -> i=j!=k, 1 -> i=k!=j, 2 -> j=k!=i
+    same_partner = (case == 0) | ((case == 1) & (sub == 0))
+    jb_same = (ja + 1 + rng.integers(max(J - 1, 1), size=P)) % J if J > 1 else ja
+    other = (ta + 1 + rng.integers(max(B - 1, 1), size=P)) % B
+    tb = np.where(same_partner, ta, other)
+    jb = np.where(same_partner, jb_same, rng.integers(J, size=P))
+    lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
+    third = rng.integers(max(B - 2, 1), size=P)  # uniform over tasks other than ta, tb
+    third = third + (third >= lo)
+    third = third + (third >= hi)
+    other_k = (ta + 1 + rng.integers(max(B - 1, 1), size=P)) % B
+    tk = np.select([case == 0, (case == 1) & (sub == 0), (case == 1) & (sub == 1), case == 1],
+                   [ta, other_k, ta, tb], default=third)
+    realised = np.where((ta == tb) & (tb == tk), 0,
+                        np.where((ta != tb) & (tb != tk) & (ta != tk), 2, 1))
+    return ta * J + ja, tb * J + jb, tk, realised
+
+
+def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act) -> torch.Tensor:
+    """d_Cm for each pair: (P,) from contexts (P, z) and anchor transitions (P, n, .)."""
+    n = anchor_obs.shape[1]
+    c = torch.stack([c_i, c_j])[:, :, None, :].expand(2, c_i.shape[0], n, c_i.shape[-1])
+    sa = torch.cat([anchor_obs, anchor_act], -1).expand(2, *anchor_obs.shape[:2], -1)
+    x = torch.cat([sa, c], -1)
+    r = r_est(x).squeeze(-1)  # (2, P, n)
+    s = s_est(x)  # the s + delta offset cancels in the difference
+    return ((r[0] - r[1]).abs() + (s[0] - s[1]).norm(dim=-1)).mean(-1)
+
+
+def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True):
+    """L_Cm = mean over pairs of (d_Cm(c_i, c_j)^2 - ||c_i - c_j||^2)^2 (Eq. 9)."""
+    c_i, c_j = c[i], c[j]
+    if detach_target:
+        with torch.no_grad():
+            d_cm = characteristic_metric(r_est, s_est, c_i.detach(), c_j.detach(), anchor_obs, anchor_act)
+    else:
+        d_cm = characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act)
+    d2 = (c_i - c_j).pow(2).sum(-1)  # d^2 directly: no sqrt, smooth when c_i = c_j
+    return ((d_cm ** 2 - d2) ** 2).mean()
+
+
+# -- L_Cycl (Eq. 10-15) -------------------------------------------------------------------------
+
+
+def _info_nce(prior, target, W, labels, win_valid) -> torch.Tensor:
+    """Mean over valid (row, t) of -log softmax_b(prior_a^t W target_b^t)[a]; same-task b != a masked."""
+    n = prior.shape[0]
+    scores = torch.einsum("atz,zy,bty->tab", prior, W, target)  # (Tw, N, N)
+    eye = torch.eye(n, dtype=torch.bool)
+    same_task = (labels[:, None] == labels[None, :]) & ~eye
+    invalid_col = (~win_valid).T[:, None, :] & ~eye  # partner windows that run past an episode end
+    scores = scores.masked_fill(same_task[None] | invalid_col, float("-inf"))
+    logp = torch.log_softmax(scores, dim=-1).diagonal(dim1=1, dim2=2)  # (Tw, N)
+    valid = win_valid.T
+    return -torch.where(valid, logp, torch.zeros_like(logp)).sum() / valid.sum().clamp(min=1)
+
+
+def cyclic_losses(c_t, step_valid, labels, W, inv, K: int, use_for=True, use_back=True, use_inv=True):
+    """(L_For, L_Back, L_Inv) on per-transition contexts ``c_t`` (N, T, z), all windows at once."""
+    n, T, z = c_t.shape
+    if K > T:
+        raise ValueError(f"subtrajectory length K={K} exceeds the context sequence length {T}")
+    zero = c_t.sum() * 0.0
+    S = F.pad(torch.cumsum(c_t, 1), (0, 0, 1, 0))  # S[:, u] = sum of c^0 .. c^{u-1}
+    Mv = F.pad(torch.cumsum(step_valid.float(), 1), (1, 0))
+    t = torch.arange(T - K + 1)
+    win_valid = (Mv[:, t + K] - Mv[:, t]) == K  # (N, Tw) every step of the window is real data
+    l_for = l_back = l_inv = zero
+    if use_for:
+        prior = (S[:, t + K - 1] - S[:, t]) / (K - 1)
+        l_for = _info_nce(prior, c_t[:, t + K - 1], W, labels, win_valid)
+    if use_back:
+        prior = (S[:, t + K] - S[:, t + 1]) / (K - 1)
+        l_back = _info_nce(prior, c_t[:, t], W, labels, win_valid)
+    if use_inv and K > 2:
+        target = (S[:, t + K - 1] - S[:, t + 1]) / (K - 2)
+        pred = inv(torch.cat([c_t[:, t], c_t[:, t + K - 1]], -1))
+        err = ((pred - target) ** 2).mean(-1)
+        l_inv = (err * win_valid).sum() / win_valid.sum().clamp(min=1)
+    return l_for, l_back, l_inv
+
+
+@register("tcmrl")
+class TCMRL(ContextMethod):
+    def __init__(self, cfg, obs_dim: int, act_dim: int):
+        super().__init__(cfg, obs_dim, act_dim)
+        z, h, nh = cfg.latent, cfg.hidden, cfg.n_hidden
+        self.r_est = mlp(obs_dim + act_dim + z, 1, h, nh)
+        self.s_est = mlp(obs_dim + act_dim + z, obs_dim, h, nh)
+        self.inv = mlp(2 * z, z, h, nh)
+        # The bilinear score of Eq. 11/13; a parameter of this module, so it is in the optimiser.
+        self.W = nn.Parameter(torch.eye(z) + 0.01 * torch.randn(z, z))
+
+    def loss(self, batch: ContextBatch):
+        cfg = self.cfg
+        B, J, T, z = batch.c_t.shape
+        c = batch.c_seq.reshape(B * J, z)
+        labels = batch.labels
+        logs: dict[str, float] = {}
+        l_r, l_s = estimator_losses(self.r_est, self.s_est, batch.c_seq, batch.ctx, batch.mask)
+        total = cfg.w_r * l_r + cfg.w_s * l_s
+        logs.update(L_r=l_r.item(), L_s=l_s.item())
+        if cfg.w_dm:
+            l_dm = distance_metric_loss(c, labels, cfg.dm_zeta, cfg.dm_eps)
+            total = total + cfg.w_dm * l_dm
+            logs["L_Dm"] = l_dm.item()
+        if cfg.w_cm:
+            i, j, k, case = draw_cm_triples(B, J, cfg.cm_pairs or B * J, batch.rng)
+            n = min(cfg.cm_anchor, batch.rl["obs"].shape[1])
+            kt = torch.as_tensor(k)
+            l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, torch.as_tensor(i), torch.as_tensor(j),
+                                              batch.rl["obs"][kt, :n], batch.rl["act"][kt, :n],
+                                              detach_target=not cfg.cm_grad)
+            total = total + cfg.w_cm * l_cm
+            logs["L_Cm"] = l_cm.item()
+            freq = np.bincount(case, minlength=3) / len(case)
+            logs.update({f"cm_case_{name}": float(f) for name, f in zip(CASES, freq)})
+        if cfg.w_cycl and (cfg.use_for or cfg.use_back or cfg.use_inv):
+            l_for, l_back, l_inv = cyclic_losses(batch.c_t.reshape(B * J, T, z), batch.mask.reshape(B * J, T),
+                                                 labels, self.W, self.inv, cfg.K, cfg.use_for, cfg.use_back,
+                                                 cfg.use_inv)
+            total = total + cfg.w_cycl * (l_for + l_back + l_inv)
+            logs.update(L_For=l_for.item(), L_Back=l_back.item(), L_Inv=l_inv.item())
+        return total, logs

@@ -1,0 +1,226 @@
+"""Meta-training (paper Algorithm 1): the shared backbone plus a method's context objectives.
+
+One gradient step on a meta-batch of B distinct training tasks:
+  1. sample 256 transitions per task (RL batch) and J context sequences per task;
+  2. c^t = e(h^t) for every context transition; sequence contexts c_{i,j} and task context c_i are
+     masked means (Eq. 1);
+  3. the method's loss on the contexts (TCMRL: Eq. 2, 9, 15 and 20; FOCAL: Eq. 20);
+  4. BRAC: the dual critic D takes ``dual_iters`` steps; then the SAC losses with c_i detached;
+  5. one backward of (method loss + SAC losses), one Adam step; alpha and the V target follow.
+
+``Trainer(cfg, run_dir).fit()`` writes ``config.json``, ``metrics.jsonl``/``.csv``, TensorBoard
+under ``tb/``, and ``checkpoint.pt`` (atomic) every ``checkpoint_every`` steps; ``resume=True``
+continues from the checkpoint with bit-identical results to an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from tcmrl import evaluation
+from tcmrl.config import TrainConfig, load_config
+from tcmrl.data import TaskData, load
+from tcmrl.envs import get_family
+from tcmrl.errors import ConfigError
+from tcmrl.loggers import make_loggers
+from tcmrl.methods import ContextBatch, get_method
+from tcmrl.nets import ContextEncoder
+from tcmrl.rl import ActorCritic
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None):
+        self.cfg, self.run_dir = cfg, run_dir
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)
+        ds = self.dataset
+        self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
+        if self.family.test_tasks != ds.split.get("test_tasks"):
+            raise ConfigError(f"{cfg.data}: the dataset's test split differs from family '{cfg.family}' "
+                              "with its seed (dataset made by another tcmrl version?)")
+        self.data = TaskData.from_dataset(ds, "train")
+        if cfg.meta_batch > self.data.n_tasks:
+            raise ConfigError(f"config field 'meta_batch' = {cfg.meta_batch} exceeds the "
+                              f"{self.data.n_tasks} training tasks")
+        H = ds.horizon
+        self.seq_len = cfg.ctx_len or H
+        self.concat = 1 if cfg.ctx_len else (cfg.ctx_concat or max(1, math.ceil(cfg.K / H)))
+        if cfg.method == "tcmrl" and cfg.w_cycl and cfg.K > self.seq_len * self.concat:
+            raise ConfigError(f"config field 'K' = {cfg.K} exceeds the context sequence length "
+                              f"{self.seq_len * self.concat}")
+        obs_dim, act_dim = ds.obs_dim, ds.act_dim
+        with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
+            torch.manual_seed(cfg.seed)
+            self.encoder = ContextEncoder(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden)
+            self.ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
+            self.method = get_method(cfg.method)(cfg, obs_dim, act_dim)
+        self.opt = torch.optim.Adam([*self.encoder.parameters(), *self.method.parameters(),
+                                     *self.ac.rl_parameters()], lr=cfg.lr)
+        self.opt_dual = torch.optim.Adam(self.ac.dual.parameters(), lr=cfg.dual_lr)
+        self.opt_alpha = torch.optim.Adam([self.ac.alpha], lr=cfg.alpha_lr)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.step = 0
+        self.train_time = 0.0
+        os.makedirs(run_dir, exist_ok=True)
+        cfg_path = os.path.join(run_dir, "config.json")
+        if resume:
+            if not os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+                raise ConfigError(f"{run_dir}: nothing to resume (no {CHECKPOINT})")
+            saved = load_config(cfg_path)
+            if saved != cfg:
+                diff = sorted(k for k in vars(cfg) if getattr(cfg, k) != getattr(saved, k) and k != "steps")
+                if diff:
+                    raise ConfigError(f"{cfg_path}: --resume with a different config (fields {diff})")
+            self.load_checkpoint()
+        elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+            raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")
+        with open(cfg_path + ".tmp", "w") as fh:
+            fh.write(cfg.to_json())
+        os.replace(cfg_path + ".tmp", cfg_path)
+
+    # -- one gradient step ------------------------------------------------------------------------
+    def sample(self):
+        cfg, B = self.cfg, self.cfg.meta_batch
+        rows = self.rng.choice(self.data.n_tasks, B, replace=False)
+        rl = self.data.sample_transitions(rows, cfg.rl_batch, self.rng)
+        w = self.data.sample_windows(rows, cfg.n_ctx_traj * self.concat, cfg.ctx_len or None, self.rng)
+        T = self.seq_len * self.concat  # chain `concat` trajectories into one context sequence
+        ctx = {k: v.reshape(B, cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
+        return rl, ctx
+
+    def train_step(self) -> dict[str, float]:
+        cfg = self.cfg
+        rl, ctx = self.sample()
+        mask = ctx.pop("mask")
+        c_t = self.encoder(ctx["obs"], ctx["act"], ctx["ctx_rew"], ctx["next_obs"])  # (B, J, T, z)
+        c_seq = ContextEncoder.aggregate(c_t, mask, 2)
+        c_task = ContextEncoder.aggregate(c_t, mask, (1, 2))
+        method_loss, logs = self.method.loss(ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng, self.gen))
+
+        B, n = rl["obs"].shape[:2]
+        c_rl = c_task.detach()[:, None, :].expand(B, n, c_task.shape[-1])  # the RL losses never train e
+        flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
+        sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
+        a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
+
+        div = None
+        if cfg.brac or cfg.train_dual_without_brac:
+            with torch.no_grad():
+                a_pi = self.ac.pi(sc, generator=self.gen)[0]
+            for _ in range(cfg.dual_iters):
+                loss_d, div = self.ac.dual_loss(sc, a, a_pi, cfg.dual_gp, self.gen)
+                self.opt_dual.zero_grad(set_to_none=True)
+                loss_d.backward()
+                self.opt_dual.step()
+            logs["divergence"] = div.item()
+
+        rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen)
+        self.opt.zero_grad(set_to_none=True)
+        (method_loss + rl_loss).backward()
+        self.opt.step()
+        if cfg.brac:  # alpha rises when the divergence exceeds its target
+            loss_alpha = self.ac.alpha * (cfg.target_divergence - div)
+            self.opt_alpha.zero_grad(set_to_none=True)
+            loss_alpha.backward()
+            self.opt_alpha.step()
+            with torch.no_grad():
+                self.ac.alpha.clamp_(0.0, cfg.alpha_max)
+            logs["alpha"] = self.ac.alpha.item()
+        self.ac.update_targets(cfg.tau)
+        logs.update(rl_logs, loss_context=method_loss.item())
+        return logs
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"step": self.step, "train_time": self.train_time, "encoder": self.encoder.state_dict(),
+                "ac": self.ac.state_dict(), "method": self.method.state_dict(), "opt": self.opt.state_dict(),
+                "opt_dual": self.opt_dual.state_dict(), "opt_alpha": self.opt_alpha.state_dict(),
+                "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state()}
+
+    def save_checkpoint(self) -> None:
+        path = os.path.join(self.run_dir, CHECKPOINT)
+        tmp = f"{path}.tmp-{os.getpid()}"
+        torch.save(self.state(), tmp)
+        os.replace(tmp, path)
+
+    def load_checkpoint(self) -> None:
+        path = os.path.join(self.run_dir, CHECKPOINT)
+        try:
+            st = torch.load(path, weights_only=True)
+            self.encoder.load_state_dict(st["encoder"])
+            self.ac.load_state_dict(st["ac"])
+            self.method.load_state_dict(st["method"])
+            self.opt.load_state_dict(st["opt"])
+            self.opt_dual.load_state_dict(st["opt_dual"])
+            self.opt_alpha.load_state_dict(st["opt_alpha"])
+            self.rng.bit_generator.state = json.loads(st["rng"])
+            self.gen.set_state(st["gen"])
+        except Exception as e:
+            raise ConfigError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from None
+        self.step, self.train_time = int(st["step"]), float(st["train_time"])
+
+    # -- the loop ---------------------------------------------------------------------------------
+    def evaluate(self, split: str = "test", seed: int = 0) -> dict:
+        ids = self.family.test_tasks if split == "test" else self.family.train_tasks
+        return evaluation.meta_test(self.encoder, self.ac, self.family, ids, self.cfg.adapt_episodes,
+                                    self.cfg.explore_steps, seed=seed)
+
+    def fit(self, stop_at: int | None = None, progress: bool = True) -> dict:
+        """Train until ``cfg.steps`` (or ``stop_at``, to simulate an interruption in tests)."""
+        cfg = self.cfg
+        end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
+        log = make_loggers(self.run_dir, purge_after=self.step)
+        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
+                   disable=not progress, dynamic_ncols=True)
+        acc: dict[str, list] = {}
+        t_last, s_last = time.perf_counter(), self.step
+        try:
+            while self.step < end:
+                t0 = time.perf_counter()
+                logs = self.train_step()
+                self.train_time += time.perf_counter() - t0
+                self.step += 1
+                bar.update(1)
+                for k, v in logs.items():
+                    acc.setdefault(k, []).append(v)
+                if self.step % cfg.log_every == 0 or self.step == end:
+                    now = time.perf_counter()
+                    means = {k: float(np.mean(v)) for k, v in acc.items()}
+                    means["steps_per_s"] = (self.step - s_last) / max(now - t_last, 1e-9)
+                    t_last, s_last, acc = now, self.step, {}
+                    log.log(self.step, means)
+                    bar.set_postfix({k: f"{means[k]:.3g}" for k in ("steps_per_s", "loss_q", "loss_context")})
+                if cfg.eval_every and self.step % cfg.eval_every == 0:
+                    res = self.evaluate("test", seed=self.step)
+                    log.log(self.step, {"eval/return_ood": float(res["final_return"].mean())})
+                if self.step % cfg.checkpoint_every == 0 or self.step == end:
+                    self.save_checkpoint()
+        finally:
+            bar.close()
+            log.close()
+        summary = {"step": self.step, "train_time_s": self.train_time,
+                   "steps_per_s": self.step / max(self.train_time, 1e-9)}
+        _write_json(os.path.join(self.run_dir, "train_summary.json"), summary)
+        return summary
+
+
+def train(cfg: TrainConfig, run_dir: str, resume: bool = False, progress: bool = True) -> dict:
+    return Trainer(cfg, run_dir, resume=resume).fit(progress=progress)

@@ -1,0 +1,235 @@
+"""Each vectorised context loss against a slow, obviously-correct loop, on random inputs
+(values and gradients), plus degenerate inputs (K = 2, K = T, one task, padding)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tcmrl.methods.focal import distance_metric_loss
+from tcmrl.methods.tcmrl import characteristic_metric_loss, cyclic_losses, draw_cm_triples, estimator_losses
+from tcmrl.nets import mlp
+
+torch.set_default_dtype(torch.float64)  # exact comparisons; restored below
+
+
+def teardown_module():
+    torch.set_default_dtype(torch.float32)
+
+
+def _grad(fn, *xs):
+    xs = [x.detach().clone().requires_grad_(True) for x in xs]
+    out = fn(*xs)
+    if not out.requires_grad:  # e.g. L_Inv for K = 2: a constant zero
+        return out.detach(), tuple(None for _ in xs)
+    grads = torch.autograd.grad(out, xs, allow_unused=True)
+    return out.detach(), grads
+
+
+# -- L_Dm (Eq. 20) -----------------------------------------------------------------------------
+
+
+def slow_dm(c, labels, zeta, eps):
+    terms = []
+    for i in range(len(c)):
+        for j in range(i + 1, len(c)):
+            d2 = sum((c[i, k] - c[j, k]) ** 2 for k in range(c.shape[1]))
+            terms.append(d2 if labels[i] == labels[j] else zeta / (d2 + eps))
+    return sum(terms) / len(terms)
+
+
+def test_distance_metric_loss_matches_loop():
+    g = torch.Generator().manual_seed(0)
+    c = torch.randn(10, 4, generator=g)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, 0, 4])
+    v, gv = _grad(lambda x: distance_metric_loss(x, labels, 1.5, 0.1), c)
+    s, gs = _grad(lambda x: slow_dm(x, labels.tolist(), 1.5, 0.1), c)
+    torch.testing.assert_close(v, s)
+    torch.testing.assert_close(gv[0], gs[0])
+
+
+# -- L_r, L_s (Eq. 2) --------------------------------------------------------------------------
+
+
+def test_estimator_losses_match_loop():
+    g = torch.Generator().manual_seed(1)
+    B, J, T, o, a, z = 3, 2, 5, 3, 2, 4
+    r_est, s_est = mlp(o + a + z, 1, 8, 1), mlp(o + a + z, o, 8, 1)
+    ctx = {"obs": torch.randn(B, J, T, o, generator=g), "act": torch.randn(B, J, T, a, generator=g),
+           "ctx_rew": torch.randn(B, J, T, 1, generator=g), "next_obs": torch.randn(B, J, T, o, generator=g)}
+    mask = torch.ones(B, J, T, dtype=torch.bool)
+    mask[1, 0, 3:] = False  # a sequence that ended early
+    c_seq = torch.randn(B, J, z, generator=g)
+
+    def slow(c):
+        lr = ls = 0.0
+        n = 0
+        for b in range(B):
+            for j in range(J):
+                jj = (j + 1) % J  # context j predicts the next sequence of its task
+                for t in range(T):
+                    if not mask[b, jj, t]:
+                        continue
+                    x = torch.cat([ctx["obs"][b, jj, t], ctx["act"][b, jj, t], c[b, j]])
+                    lr = lr + (r_est(x)[0] - ctx["ctx_rew"][b, jj, t, 0]) ** 2
+                    s_hat = ctx["obs"][b, jj, t] + s_est(x)
+                    ls = ls + ((s_hat - ctx["next_obs"][b, jj, t]) ** 2).mean()
+                    n += 1
+        return lr / n, ls / n
+
+    for k in range(2):
+        v, gv = _grad(lambda c: estimator_losses(r_est, s_est, c, ctx, mask)[k], c_seq)
+        s, gs = _grad(lambda c: slow(c)[k], c_seq)
+        torch.testing.assert_close(v, s)
+        torch.testing.assert_close(gv[0], gs[0])
+
+
+# -- L_Cm (Eq. 5-9) ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("detach", [True, False])
+def test_characteristic_metric_loss_matches_loop(detach):
+    g = torch.Generator().manual_seed(2)
+    N, P, n, o, a, z = 6, 7, 4, 3, 2, 5
+    r_est, s_est = mlp(o + a + z, 1, 8, 1), mlp(o + a + z, o, 8, 1)
+    c = torch.randn(N, z, generator=g)
+    i = torch.randint(0, N, (P,), generator=g)
+    j = torch.randint(0, N, (P,), generator=g)
+    so, sa = torch.randn(P, n, o, generator=g), torch.randn(P, n, a, generator=g)
+
+    def slow(cc):
+        total = 0.0
+        for p in range(P):
+            ci, cj = cc[i[p]], cc[j[p]]
+            if detach:
+                ci_t, cj_t = ci.detach(), cj.detach()
+            else:
+                ci_t, cj_t = ci, cj
+            dcm = 0.0
+            for t in range(n):
+                xi, xj = torch.cat([so[p, t], sa[p, t], ci_t]), torch.cat([so[p, t], sa[p, t], cj_t])
+                # Eq. 5-7 with the ground truth written out: it cancels in the difference.
+                r_true, s_true = 0.3, so[p, t] * 0.7
+                r_acc_i, r_acc_j = r_est(xi)[0] - r_true, r_est(xj)[0] - r_true
+                s_acc_i = (so[p, t] + s_est(xi)) - s_true
+                s_acc_j = (so[p, t] + s_est(xj)) - s_true
+                dcm = dcm + abs(r_acc_i - r_acc_j) + torch.sqrt(((s_acc_i - s_acc_j) ** 2).sum())
+            dcm = dcm / n
+            if detach:
+                dcm = dcm.detach()
+            d = torch.sqrt(((ci - cj) ** 2).sum())
+            total = total + (dcm ** 2 - d ** 2) ** 2
+        return total / P
+
+    # avoid i == j pairs for the sqrt in the slow loop's gradient
+    j = torch.where(i == j, (j + 1) % N, j)
+    v, gv = _grad(lambda cc: characteristic_metric_loss(r_est, s_est, cc, i, j, so, sa, detach), c)
+    s, gs = _grad(slow, c)
+    torch.testing.assert_close(v, s)
+    torch.testing.assert_close(gv[0], gs[0])
+
+
+def test_cm_triples_cover_the_three_cases():
+    rng = np.random.default_rng(0)
+    B, J, P = 8, 2, 3000
+    i, j, k, case = draw_cm_triples(B, J, P, rng)
+    ti, tj = i // J, j // J
+    real = np.where((ti == tj) & (tj == k), 0, np.where((ti != tj) & (tj != k) & (ti != k), 2, 1))
+    np.testing.assert_array_equal(case, real)
+    freq = np.bincount(case, minlength=3) / P
+    assert np.all(np.abs(freq - 1 / 3) < 0.02), freq
+    assert np.all(i != j)  # partners are other sequences (same task: the other trajectory)
+    assert np.all((0 <= k) & (k < B))
+    # two-equal case uses all three sub-patterns
+    two = case == 1
+    assert {(a == b, b == c) for a, b, c in zip(ti[two], tj[two], k[two])} == {(True, False), (False, False),
+                                                                             (False, True)}
+    # degenerate batches: one task -> only all-equal; two tasks -> never all-distinct
+    assert set(draw_cm_triples(1, 2, 30, rng)[3]) == {0}
+    assert 2 not in set(draw_cm_triples(2, 2, 300, rng)[3])
+
+
+# -- L_Cycl (Eq. 10-15) --------------------------------------------------------------------------
+
+
+def slow_cyclic(c, valid, labels, W, inv, K):
+    N, T, z = c.shape
+    mean = lambda a, s, e: sum(c[a, u] for u in range(s, e + 1)) / (e - s + 1)  # noqa: E731
+    win_ok = lambda a, t: all(valid[a, u] for u in range(t, t + K))  # noqa: E731
+    out = []
+    for direction in ("for", "back"):
+        total, cnt = 0.0, 0
+        for t in range(T - K + 1):
+            for a in range(N):
+                if not win_ok(a, t):
+                    continue
+                if direction == "for":
+                    prior, tgt = mean(a, t, t + K - 2), lambda b: c[b, t + K - 1]  # noqa: E731
+                else:
+                    prior, tgt = mean(a, t + 1, t + K - 1), lambda b: c[b, t]  # noqa: E731
+                num = torch.exp(prior @ W @ tgt(a))
+                den = num + sum(torch.exp(prior @ W @ tgt(b)) for b in range(N)
+                                if b != a and labels[b] != labels[a] and win_ok(b, t))
+                total = total - torch.log(num / den)
+                cnt += 1
+        out.append(total / max(cnt, 1))
+    total, cnt = 0.0, 0
+    if K > 2:
+        for t in range(T - K + 1):
+            for a in range(N):
+                if win_ok(a, t):
+                    pred = inv(torch.cat([c[a, t], c[a, t + K - 1]]))
+                    total = total + ((pred - mean(a, t + 1, t + K - 2)) ** 2).mean()
+                    cnt += 1
+    out.append(total / max(cnt, 1) if cnt else torch.zeros(()))
+    return out
+
+
+@pytest.mark.parametrize("K,T,labels,pad", [
+    (4, 9, [0, 0, 1, 1, 2, 2], False),   # typical: two sequences per task
+    (4, 9, [0, 0, 1, 1, 2, 2], True),    # with an early-terminated sequence
+    (2, 6, [0, 1, 2], False),            # K = 2: no intermediate steps, L_Inv = 0
+    (6, 6, [0, 0, 1, 1], False),         # K = T: a single window
+    (3, 5, [0, 0], False),               # a batch of one task: no negatives
+])
+def test_cyclic_losses_match_loop(K, T, labels, pad):
+    g = torch.Generator().manual_seed(3)
+    N, z = len(labels), 3
+    c = torch.randn(N, T, z, generator=g)
+    valid = torch.ones(N, T, dtype=torch.bool)
+    if pad:
+        valid[2, T - 3:] = False
+    W = torch.randn(z, z, generator=g) * 0.5
+    inv = mlp(2 * z, z, 6, 1)
+    lab = torch.tensor(labels)
+    for k in range(3):
+        v, gv = _grad(lambda cc, ww: cyclic_losses(cc, valid, lab, ww, inv, K)[k], c, W)
+        s, gs = _grad(lambda cc, ww: slow_cyclic(cc, valid, labels, ww, inv, K)[k], c, W)
+        torch.testing.assert_close(v, s.reshape(()) if torch.is_tensor(s) else torch.tensor(float(s)))
+        for a_, b_ in zip(gv, gs):
+            if b_ is None:
+                assert a_ is None or torch.all(a_ == 0)
+            else:
+                torch.testing.assert_close(a_, b_)
+    if K == 2:
+        assert cyclic_losses(c, valid, lab, W, inv, K)[2].item() == 0.0
+    if len(set(labels)) == 1:  # one task: the only candidate is the positive itself
+        assert abs(cyclic_losses(c, valid, lab, W, inv, K)[0].item()) < 1e-12
+
+
+def test_cyclic_k_larger_than_sequence_is_an_error():
+    with pytest.raises(ValueError, match="exceeds"):
+        cyclic_losses(torch.randn(2, 4, 3), torch.ones(2, 4, dtype=torch.bool), torch.tensor([0, 1]),
+                      torch.eye(3), mlp(6, 3, 4, 1), 5)
+
+
+def test_info_nce_of_perfectly_separated_tasks_is_small():
+    # Contexts constant within a task and orthogonal across tasks, W = scale * I: loss -> 0.
+    z, T = 4, 8
+    base = torch.eye(z) * 10
+    c = base[:, None, :].expand(z, T, z).clone()
+    l_for, l_back, _ = cyclic_losses(c, torch.ones(z, T, dtype=torch.bool), torch.arange(z), torch.eye(z), None, 4,
+                                     use_inv=False)
+    assert l_for.item() < 1e-6 and l_back.item() < 1e-6
+    assert math.isfinite(l_for.item())
