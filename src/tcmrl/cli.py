@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -99,6 +100,75 @@ def cmd_data(args) -> int:
     return 0
 
 
+ABLATION_FLAGS = {"no_cm": "no-cm", "no_cycl": "no-cycl", "no_for": "no-for", "no_back": "no-back",
+                  "no_inv": "no-inv", "only_for": "only-for", "only_back": "only-back", "only_inv": "only-inv"}
+
+
+def cmd_train(args) -> int:
+    from tcmrl.config import VARIANTS, make_train_config
+    from tcmrl.train import Trainer
+
+    overrides = _parse_overrides(args.set)
+    variant = args.variant
+    for flag, name in ABLATION_FLAGS.items():
+        if getattr(args, flag):
+            if variant != "full":
+                raise TcmrlError(f"--{name} and --variant {variant}: choose one ablation")
+            variant = name
+    for k in ("steps", "seed", "K"):
+        if getattr(args, k) is not None:
+            overrides[k] = getattr(args, k)
+    cfg = make_train_config(args.family, args.method, preset=args.preset or "", variant=variant, data=args.data,
+                            **overrides)
+    assert variant in VARIANTS
+    trainer = Trainer(cfg, args.out, resume=args.resume)
+    summary = trainer.fit(progress=not args.quiet)
+    print(f"trained {cfg.method} on {cfg.family} ({variant}) to step {summary['step']}: "
+          f"{summary['steps_per_s']:.2f} steps/s; run directory {args.out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from tcmrl.evaluation import evaluate_run
+
+    res = evaluate_run(args.run, seed=args.seed, offline=args.offline)
+    for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
+        r = res[tag]
+        curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
+        extra = f"; offline-context protocol {r['offline_context_return']:.2f}" if "offline_context_return" in r else ""
+        print(f"{name}: return {r['return']:.2f} (random policy {r['random_policy_return']:.2f}); "
+              f"per-episode [{curve}]{extra}")
+    print(f"wrote {args.run}/eval/results.json and contexts.npz")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    import json
+
+    from tcmrl import bench
+
+    threads = args.threads or os.cpu_count() or 1
+    if args.bench_command == "train":
+        names = args.config or ["point-paper", "point-paper-focal", "point-peer-equivalent"]
+        bad = sorted(set(names) - set(bench.BENCH_CONFIGS))
+        if bad:
+            raise TcmrlError(f"unknown bench config(s) {bad}; choose from {sorted(bench.BENCH_CONFIGS)}")
+        res = bench.bench_train(names, threads, args.steps, args.warmup)
+        print(json.dumps(res, indent=1) if args.json else bench.format_train(res))
+    else:
+        res = bench.bench_eval(args.family, threads, args.data)
+        print(json.dumps(res, indent=1) if args.json else bench.format_eval(res))
+    return 0
+
+
+def cmd_report(args) -> int:
+    from tcmrl.analysis.report import report
+
+    path = report(args.runs, args.out, tsne=not args.no_tsne)
+    print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcmrl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=_version())
@@ -130,6 +200,50 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--out", required=True, help="directory for the Minari datasets")
     dm.add_argument("--task", type=int, action="append", help="only this task id (repeatable)")
     d.set_defaults(func=cmd_data)
+
+    t = sub.add_parser("train", help="meta-train a method on an offline dataset (resumable)")
+    t.add_argument("--family", required=True)
+    t.add_argument("--method", default="tcmrl", help="tcmrl | focal")
+    t.add_argument("--data", required=True, help="dataset file from tcmrl collect")
+    t.add_argument("--out", required=True, help="run directory")
+    t.add_argument("--steps", type=int, help="gradient steps (default: the family's paper budget)")
+    t.add_argument("--seed", type=int)
+    t.add_argument("--K", type=int, help="subtrajectory length of L_Cycl")
+    t.add_argument("--preset", help="peer-equivalent | tiny")
+    t.add_argument("--variant", default="full", help="ablation by name (full, no-cm, no-cycl, no-for, ...)")
+    for flag, name in ABLATION_FLAGS.items():
+        t.add_argument(f"--{name}", dest=flag, action="store_true", help=f"ablation '{name}' (Table 3)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("evaluate", help="meta-test a run (Algorithm 2) on test and training tasks")
+    ev.add_argument("run", help="run directory")
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
+    ev.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("bench", help="speed/memory benchmarks (train step, meta-testing)")
+    bsub = b.add_subparsers(dest="bench_command", required=True, metavar="BENCH_COMMAND")
+    bt = bsub.add_parser("train", help="steps/s, peak memory, FLOPs/step and FLOP/s vs sgemm peak")
+    bt.add_argument("--config", action="append", help="bench config name (repeatable)")
+    bt.add_argument("--steps", type=int, default=20)
+    bt.add_argument("--warmup", type=int, default=3)
+    bt.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
+    bt.add_argument("--json", action="store_true")
+    be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")
+    be.add_argument("--family", default="point-robot")
+    be.add_argument("--data", help="dataset file (default: a cached quick collection)")
+    be.add_argument("--threads", type=int, default=0)
+    be.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
+
+    rp = sub.add_parser("report", help="aggregate evaluated runs into the paper's tables and figures")
+    rp.add_argument("runs", nargs="+", help="run directories (evaluated)")
+    rp.add_argument("--out", required=True)
+    rp.add_argument("--no-tsne", action="store_true")
+    rp.set_defaults(func=cmd_report)
 
     for register in _LATER_COMMANDS:
         register(sub)

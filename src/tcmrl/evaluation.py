@@ -94,3 +94,68 @@ def random_policy_return(fam, task_ids, seed: int = 0) -> np.ndarray:
     traj = run_episodes(venv, lambda o, t, tr: rng.uniform(-1, 1, (o.shape[0], fam.act_dim)), fam.horizon, seed)
     venv.close()
     return traj["rewards"].sum(1)
+
+
+def offline_trajectory_contexts(encoder, data, n_per_task: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Contexts of ``n_per_task`` random offline trajectories of every task in ``data``: (n_tasks, n, z)."""
+    rng = np.random.default_rng(seed)
+    rows = np.arange(data.n_tasks)
+    with torch.no_grad():
+        w = data.sample_windows(rows, n_per_task, None, rng)
+        c_t = encoder(w["obs"], w["act"], w["ctx_rew"], w["next_obs"])
+        c = encoder.aggregate(c_t, w["mask"], 2)
+    return data.task_ids, c.numpy()
+
+
+def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
+                 n_offline_contexts: int = 10) -> dict:
+    """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
+
+    Writes ``eval/results.json`` (returns, adaptation curves, random-policy floor, timings) and
+    ``eval/contexts.npz`` (contexts of every rollout episode and of offline trajectories).
+    """
+    import json
+    import os
+    import time
+
+    from tcmrl.config import load_config
+    from tcmrl.data import TaskData
+    from tcmrl.train import Trainer
+
+    cfg = load_config(os.path.join(run_dir, "config.json"))
+    tr = Trainer(cfg, run_dir, resume=True)
+    fam = tr.family
+    out_dir = os.path.join(run_dir, "eval")
+    os.makedirs(out_dir, exist_ok=True)
+    results = {"run": os.path.abspath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
+               "step": tr.step, "adapt_episodes": cfg.adapt_episodes,
+               "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
+    arrays: dict[str, np.ndarray] = {}
+    all_data = TaskData.from_dataset(tr.dataset, "all")
+    for split in splits:
+        ids = fam.test_tasks if split == "test" else fam.train_tasks
+        tag = "ood" if split == "test" else "id"
+        t0 = time.perf_counter()
+        res = meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
+        dt = time.perf_counter() - t0
+        rnd = random_policy_return(fam, ids, seed=seed)
+        results[tag] = {"return": float(res["final_return"].mean()), "per_task_return": res["final_return"].tolist(),
+                        "task_ids": [int(i) for i in ids], "adaptation_curve": res["episode_returns"].mean(0).tolist(),
+                        "random_policy_return": float(rnd.mean()), "test_time_s": dt}
+        arrays[f"{tag}_task_ids"] = res["task_ids"]
+        arrays[f"{tag}_episode_contexts"] = res["episode_contexts"]
+        arrays[f"{tag}_episode_returns"] = res["episode_returns"]
+        if offline:
+            off = offline_context_test(tr.encoder, tr.ac, fam, np.asarray(ids), all_data, seed=seed)
+            results[tag]["offline_context_return"] = float(off["final_return"].mean())
+    ids, ctx = offline_trajectory_contexts(tr.encoder, all_data, n_offline_contexts, seed=seed)
+    arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
+    arrays["offline_is_test"] = np.isin(ids, fam.test_tasks)
+    tmp = os.path.join(out_dir, f"contexts.tmp-{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, os.path.join(out_dir, "contexts.npz"))
+    tmp = os.path.join(out_dir, f"results.json.tmp-{os.getpid()}")
+    with open(tmp, "w") as fh:
+        json.dump(results, fh, indent=1)
+    os.replace(tmp, os.path.join(out_dir, "results.json"))
+    return results

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import resource
 import time
 
 import numpy as np
@@ -217,7 +218,9 @@ class Trainer:
             bar.close()
             log.close()
         summary = {"step": self.step, "train_time_s": self.train_time,
-                   "steps_per_s": self.step / max(self.train_time, 1e-9)}
+                   "steps_per_s": self.step / max(self.train_time, 1e-9),
+                   "peak_rss_gib_this_process": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+                   "torch_threads": torch.get_num_threads()}
         _write_json(os.path.join(self.run_dir, "train_summary.json"), summary)
         return summary
 

@@ -1,0 +1,69 @@
+"""Intra-task similarity and inter-task distinctness of contexts (paper Table 1), and t-SNE plots.
+
+Given trajectory contexts with task labels: means over all same-task pairs (intra) and all
+different-task pairs (inter) of cosine similarity, Euclidean distance and L1 distance.
+Good contexts have high intra cosine / low intra distances and low inter cosine / high inter distances.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def context_metrics(contexts: np.ndarray, labels: np.ndarray) -> dict[str, float]:
+    """contexts (N, z), labels (N,) -> intra_/inter_ {cosine, euclidean, l1} (means over pairs i < j)."""
+    c = np.asarray(contexts, dtype=np.float64)
+    labels = np.asarray(labels)
+    norm = np.linalg.norm(c, axis=1, keepdims=True)
+    unit = c / np.maximum(norm, 1e-12)
+    cos = unit @ unit.T
+    diff = c[:, None, :] - c[None, :, :]
+    euc = np.sqrt((diff ** 2).sum(-1))
+    l1 = np.abs(diff).sum(-1)
+    iu = np.triu_indices(len(c), k=1)
+    same = (labels[:, None] == labels[None, :])[iu]
+    out = {}
+    for name, m in (("cosine", cos), ("euclidean", euc), ("l1", l1)):
+        v = m[iu]
+        out[f"intra_{name}"] = float(v[same].mean()) if same.any() else float("nan")
+        out[f"inter_{name}"] = float(v[~same].mean()) if (~same).any() else float("nan")
+    return out
+
+
+def tsne_embed(contexts: np.ndarray, dim: int = 2, seed: int = 0) -> np.ndarray:
+    from sklearn.manifold import TSNE
+
+    n = len(contexts)
+    return TSNE(n_components=dim, perplexity=min(30.0, max(2.0, (n - 1) / 3)), init="pca",
+                random_state=seed).fit_transform(np.asarray(contexts, dtype=np.float64))
+
+
+def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, path: str, title: str = "",
+              dim: int = 2, seed: int = 0) -> str:
+    """t-SNE of contexts coloured by task; train tasks as dots, test tasks as crosses. Saves a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    emb = tsne_embed(contexts, dim, seed)
+    uniq = np.unique(task_ids)
+    colour = {t: plt.cm.hsv(k / max(len(uniq), 1)) for k, t in enumerate(uniq)}
+    fig = plt.figure(figsize=(6.5, 5.5))
+    ax = fig.add_subplot(111, projection="3d" if dim == 3 else None)
+    for test, marker, lab in ((False, "o", "train tasks"), (True, "x", "test tasks")):
+        sel = is_test == test
+        if not sel.any():
+            continue
+        cols = [colour[t] for t in task_ids[sel]]
+        pts = emb[sel].T
+        ax.scatter(*pts, c=cols, marker=marker, s=18 if not test else 30, label=lab, alpha=0.8)
+    ax.set_title(title or f"t-SNE ({dim}-D) of contexts, coloured by task")
+    ax.legend(loc="best")
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,241 @@
+"""``tcmrl report RUN... --out DIR``: aggregate runs over seeds into the paper's tables and figures.
+
+Runs are grouped by (family, method, variant[, K]). Each cell is the mean over seeds ± the half-width
+of a 95% bootstrap confidence interval of the mean (``scipy.stats.bootstrap``, percentile method,
+10,000 resamples; with one seed there is no interval and the cell says so). Writes ``report.md``,
+one CSV per table, adaptation-curve plots (Figure 9) and a t-SNE picture per (family, method).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections import defaultdict
+
+import numpy as np
+
+from tcmrl.analysis.contexts import context_metrics, plot_tsne
+from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
+from tcmrl.errors import ConfigError
+from tcmrl.paper import table2_returns, table9_dataset_returns
+
+PAPER_METHOD = {"tcmrl": "TCMRL", "focal": "FOCAL"}
+
+
+def mean_ci(values, seed: int = 0) -> tuple[float, float | None]:
+    """Mean and the half-width of its 95% bootstrap CI (None for fewer than two values)."""
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) < 2:
+        return float(v.mean()), None
+    if np.allclose(v, v[0]):
+        return float(v[0]), 0.0
+    from scipy.stats import bootstrap
+
+    r = bootstrap((v,), np.mean, confidence_level=0.95, n_resamples=10_000, method="percentile",
+                  random_state=np.random.default_rng(seed))
+    lo, hi = r.confidence_interval
+    return float(v.mean()), float((hi - lo) / 2)
+
+
+def fmt(mean: float, ci: float | None) -> str:
+    return f"{mean:.2f} ± {ci:.2f}" if ci is not None else f"{mean:.2f} (1 seed)"
+
+
+def variant_of(cfg: dict) -> str:
+    base = TrainConfig()
+    for name, changes in VARIANTS.items():
+        keys = {"w_cm", "w_cycl", "use_for", "use_back", "use_inv"}
+        want = {k: changes.get(k, getattr(base, k)) for k in keys}
+        if all(cfg.get(k) == v for k, v in want.items()):
+            return name
+    return "custom"
+
+
+def load_runs(paths: list[str]) -> list[dict]:
+    runs = []
+    for p in paths:
+        cfg_path, res_path = os.path.join(p, "config.json"), os.path.join(p, "eval", "results.json")
+        if not os.path.exists(cfg_path):
+            raise ConfigError(f"{p}: not a run directory (no config.json)")
+        if not os.path.exists(res_path):
+            raise ConfigError(f"{p}: not evaluated yet (no eval/results.json): run `tcmrl evaluate {p}`")
+        with open(cfg_path) as fh:
+            cfg = json.load(fh)
+        with open(res_path) as fh:
+            res = json.load(fh)
+        summ = {}
+        if os.path.exists(os.path.join(p, "train_summary.json")):
+            with open(os.path.join(p, "train_summary.json")) as fh:
+                summ = json.load(fh)
+        default_k = FAMILY_DEFAULTS[cfg["family"]].get("K", TrainConfig().K)
+        runs.append({"path": p, "cfg": cfg, "res": res, "summary": summ, "variant": variant_of(cfg),
+                     "K": cfg["K"], "default_K": cfg["K"] == default_k})
+    return runs
+
+
+def _write_csv(path: str, header: list[str], rows: list[list]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _plot_curves(groups: dict, out_dir: str) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    by_family = defaultdict(list)
+    for (family, method), runs in groups.items():
+        by_family[family].append((method, runs))
+    for family, items in by_family.items():
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+        for ax, tag, title in ((axes[0], "ood", "test tasks (OOD)"), (axes[1], "id", "training tasks (ID)")):
+            for method, runs in items:
+                curves = np.array([r["res"][tag]["adaptation_curve"] for r in runs])
+                x = np.arange(1, curves.shape[1] + 1)
+                m = curves.mean(0)
+                ax.plot(x, m, marker="o", label=f"{method} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+                if len(runs) > 1:
+                    half = np.array([mean_ci(curves[:, k])[1] for k in range(curves.shape[1])])
+                    ax.fill_between(x, m - half, m + half, alpha=0.25)
+            ax.set_xlabel("episode (last = deterministic evaluation)")
+            ax.set_title(title)
+            ax.grid(alpha=0.3)
+        axes[0].set_ylabel("return")
+        axes[1].legend()
+        fig.suptitle(f"{family}: adaptation (mean, 95% bootstrap CI over seeds)")
+        fig.tight_layout()
+        path = os.path.join(out_dir, f"adaptation-{family}.png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
+    runs = load_runs(paths)
+    if not runs:
+        raise ConfigError("report: no runs given")
+    os.makedirs(out_dir, exist_ok=True)
+    paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
+    md = ["# tcmrl report", "", f"{len(runs)} runs. Cells: mean ± half-width of the 95% bootstrap CI of the mean "
+          "over seeds (scipy.stats.bootstrap, percentile, 10k resamples). Paper values from its Table 2 "
+          "(6 seeds).", ""]
+
+    # Table 2: main comparison (full variant, default K)
+    main = defaultdict(list)
+    for r in runs:
+        if r["variant"] == "full" and r["default_K"]:
+            main[(r["cfg"]["family"], r["cfg"]["method"])].append(r)
+    rows = []
+    md += ["## Table 2: meta-test returns", "",
+           "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) | random policy (OOD) |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for (family, method), rs in sorted(main.items()):
+        ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
+        rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
+        p_ood = paper.get((family, "ood", PAPER_METHOD.get(method, method)))
+        p_id = paper.get((family, "id", PAPER_METHOD.get(method, method)))
+        pf = lambda p: f"{p[0]:.2f} ± {p[1]:.2f}" if p else "n/a"  # noqa: E731
+        steps = sorted({r["res"]["step"] for r in rs})
+        md.append(f"| {family} | {method} | {len(rs)} | {'/'.join(map(str, steps))} | {fmt(*ood)} | {pf(p_ood)} | "
+                  f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} |")
+        rows.append([family, method, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
+                     p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
+    _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
+                                                     "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
+
+    # Table 3 (ablations) and Table 4 (K)
+    for title, key, fname in (("Table 3: ablations of TCMRL", "variant", "table3.csv"),
+                              ("Table 4: subtrajectory length K", "K", "table4.csv")):
+        groups = defaultdict(list)
+        for r in runs:
+            if r["cfg"]["method"] != "tcmrl":
+                continue
+            if key == "variant" and r["default_K"]:
+                groups[(r["cfg"]["family"], r["variant"])].append(r)
+            if key == "K" and r["variant"] == "full":
+                groups[(r["cfg"]["family"], r["K"])].append(r)
+        if len(groups) <= len({f for f, _ in groups}):
+            continue  # nothing to compare
+        md += ["", f"## {title}", "", f"| family | {key} | seeds | OOD | ID |", "|---|---|---|---|---|"]
+        rows = []
+        for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+            ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
+            id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
+            md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {fmt(*id_)} |")
+            rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
+        _write_csv(os.path.join(out_dir, fname), ["family", key, "seeds", "ood_mean", "ood_ci95", "id_mean",
+                                                  "id_ci95"], rows)
+
+    # Table 1: context metrics (offline trajectory contexts, all tasks), averaged over seeds
+    md += ["", "## Table 1: intra-task similarity / inter-task distinctness of contexts", "",
+           "Offline trajectory contexts (10 per task, all tasks). Intra: same-task pairs; inter: different tasks.",
+           "", "| family | method | intra cos ↑ | intra euclid ↓ | intra L1 ↓ | inter cos ↓ | inter euclid ↑ | "
+           "inter L1 ↑ |", "|---|---|---|---|---|---|---|---|"]
+    rows = []
+    for (family, method), rs in sorted(main.items()):
+        ms = []
+        for r in rs:
+            z = np.load(os.path.join(r["path"], "eval", "contexts.npz"), allow_pickle=False)
+            c, ids = z["offline_contexts"], z["offline_task_ids"]
+            ms.append(context_metrics(c.reshape(-1, c.shape[-1]), np.repeat(ids, c.shape[1])))
+        avg = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
+        keys = ["intra_cosine", "intra_euclidean", "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"]
+        md.append(f"| {family} | {method} | " + " | ".join(f"{avg[k]:.4f}" for k in keys) + " |")
+        rows.append([family, method] + [avg[k] for k in keys])
+    _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", "intra_cosine", "intra_euclidean",
+                                                     "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"], rows)
+
+    # Table 8: cost
+    md += ["", "## Table 8: cost per run (this machine)", "",
+           "| family | method | seeds | train steps/s | train time (s) | test time (s, OOD) | peak RSS (GiB) |",
+           "|---|---|---|---|---|---|---|"]
+    for (family, method), rs in sorted(main.items()):
+        sps = np.mean([r["summary"].get("steps_per_s", np.nan) for r in rs])
+        tt = np.mean([r["summary"].get("train_time_s", np.nan) for r in rs])
+        et = np.mean([r["res"]["ood"]["test_time_s"] for r in rs])
+        mem = np.mean([r["summary"].get("peak_rss_gib_this_process", np.nan) for r in rs])
+        md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {et:.2f} | {mem:.2f} |")
+
+    # Table 9: datasets used
+    md += ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper |",
+           "|---|---|---|---|"]
+    from tcmrl.data import load
+
+    seen = set()
+    t9 = table9_dataset_returns()
+    for r in runs:
+        d = r["cfg"]["data"]
+        if d in seen or not os.path.exists(d):
+            continue
+        seen.add(d)
+        ds = load(d, verify=False)
+        md.append(f"| {ds.family} | {os.path.basename(d)} ({ds.profile}) | {ds.returns().mean():.2f} | "
+                  f"{t9.get(ds.family, 'n/a')} |")
+
+    # Figures
+    md += ["", "## Figures", ""]
+    for p in _plot_curves(main, out_dir):
+        md.append(f"![adaptation]({os.path.basename(p)})")
+    if tsne:
+        for (family, method), rs in sorted(main.items()):
+            z = np.load(os.path.join(rs[0]["path"], "eval", "contexts.npz"), allow_pickle=False)
+            c, ids, test = z["offline_contexts"], z["offline_task_ids"], z["offline_is_test"]
+            # 10 training and 10 test tasks, as the paper's Figure 5
+            rng = np.random.default_rng(0)
+            pick = np.concatenate([rng.permutation(np.flatnonzero(~test))[:10], rng.permutation(np.flatnonzero(test))[:10]])
+            path = plot_tsne(c[pick].reshape(-1, c.shape[-1]), np.repeat(ids[pick], c.shape[1]),
+                             np.repeat(test[pick], c.shape[1]), os.path.join(out_dir, f"tsne-{family}-{method}.png"),
+                             title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)")
+            md.append(f"![t-SNE]({os.path.basename(path)})")
+    md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}, K={r['K']}, seed "
+                                 f"{r['cfg']['seed']}, step {r['res']['step']})" for r in runs]
+    text = "\n".join(md) + "\n"
+    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+        fh.write(text)
+    return os.path.join(out_dir, "report.md")

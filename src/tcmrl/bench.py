@@ -1,0 +1,142 @@
+"""``tcmrl bench train`` / ``tcmrl bench eval``: speed and memory, measured in one run.
+
+bench train: for each requested config, in a fresh subprocess (so peak memory is its own), time
+gradient steps and report steps/s, peak RSS, the FLOPs of one step (counted by
+``torch.utils.flop_counter`` from the matmul shapes, forward and backward) and the achieved FLOP/s,
+next to a torch sgemm peak measured in the same run with the same thread count.
+
+bench eval: meta-test all test tasks as one batch versus a per-task sequential loop (the same code
+with one task per call), both measured here.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+
+import torch
+
+CACHE = os.environ.get("TCMRL_BENCH_DATA", os.path.join(os.path.expanduser("~"), ".cache", "tcmrl", "bench"))
+
+
+def bench_data(family: str, data: str | None) -> str:
+    from tcmrl.data import collect
+
+    if data:
+        return data
+    return collect(family, "quick", out_dir=CACHE, progress=False)
+
+
+def sgemm_peak(threads: int, n: int = 2048, reps: int = 10) -> float:
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    t = time.perf_counter()
+    for _ in range(reps):
+        torch.mm(a, b)
+    return 2 * n ** 3 * reps / (time.perf_counter() - t)
+
+
+def _worker(spec: dict) -> dict:
+    """Runs inside the subprocess: build a trainer from ``spec`` and time it."""
+    import tempfile
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from tcmrl.config import make_train_config
+    from tcmrl.train import Trainer
+
+    torch.set_num_threads(spec["threads"])
+    cfg = make_train_config(spec["family"], spec["method"], preset=spec.get("preset", ""), data=spec["data"],
+                            eval_every=0, **spec.get("overrides", {}))
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(cfg, d)
+        for _ in range(spec["warmup"]):
+            tr.train_step()
+        with FlopCounterMode(display=False) as fc:
+            tr.train_step()
+        flops = fc.get_total_flops()
+        n = spec["steps"]
+        t = time.perf_counter()
+        for _ in range(n):
+            tr.train_step()
+        dt = time.perf_counter() - t
+    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt,
+            "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+BENCH_CONFIGS = {
+    # name: (family, method, preset, overrides)
+    "point-paper": ("point-robot", "tcmrl", "", {}),
+    "point-paper-focal": ("point-robot", "focal", "", {}),
+    "point-peer-equivalent": ("point-robot", "tcmrl", "peer-equivalent", {}),
+    "cheetah-paper": ("cheetah-vel", "tcmrl", "", {}),
+    "cheetah-paper-focal": ("cheetah-vel", "focal", "", {}),
+}
+
+
+def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: dict | None = None) -> dict:
+    res = {"threads": threads, "sgemm_peak_flops": sgemm_peak(threads), "configs": {}}
+    for name in names:
+        family, method, preset, overrides = BENCH_CONFIGS[name]
+        spec = {"family": family, "method": method, "preset": preset, "overrides": overrides, "threads": threads,
+                "steps": steps, "warmup": warmup, "data": bench_data(family, (data or {}).get(family))}
+        out = subprocess.run([sys.executable, "-m", "tcmrl.bench", "_worker", json.dumps(spec)], check=True,
+                             capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        r["fraction_of_sgemm_peak"] = r["achieved_flops"] / res["sgemm_peak_flops"]
+        res["configs"][name] = r
+    return res
+
+
+def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all")) -> dict:
+    import tempfile
+
+    from tcmrl.config import make_train_config
+    from tcmrl.evaluation import meta_test
+    from tcmrl.train import Trainer
+
+    torch.set_num_threads(threads)
+    cfg = make_train_config(family, "tcmrl", data=bench_data(family, data), eval_every=0)
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(cfg, d)
+    fam = tr.family
+    out = {"family": family, "threads": threads, "adapt_episodes": cfg.adapt_episodes}
+    for split in splits:
+        ids = fam.test_tasks if split == "test" else list(range(fam.n_tasks))
+        t = time.perf_counter()
+        meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps)
+        batched = time.perf_counter() - t
+        t = time.perf_counter()
+        for i in ids:
+            meta_test(tr.encoder, tr.ac, fam, [i], cfg.adapt_episodes, cfg.explore_steps)
+        loop = time.perf_counter() - t
+        out[split] = {"tasks": len(ids), "batched_s": batched, "per_task_loop_s": loop, "speedup": loop / batched}
+    return out
+
+
+def format_train(res: dict) -> str:
+    lines = [f"torch sgemm peak ({res['threads']} threads, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s"]
+    for name, r in res["configs"].items():
+        lines.append(f"{name:24s} {r['steps_per_s']:6.2f} steps/s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
+                     f"{r['flops_per_step'] / 1e9:7.2f} GFLOP/step  {r['achieved_flops'] / 1e9:6.1f} GFLOP/s "
+                     f"({100 * r['fraction_of_sgemm_peak']:.0f}% of sgemm peak)")
+    return "\n".join(lines)
+
+
+def format_eval(res: dict) -> str:
+    lines = []
+    for split in ("test", "all"):
+        if split in res:
+            r = res[split]
+            lines.append(f"{res['family']} meta-test, {r['tasks']} tasks ({split}): one batch {r['batched_s']:.2f} s, "
+                         f"per-task loop {r['per_task_loop_s']:.2f} s -> {r['speedup']:.1f}x")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__" and len(sys.argv) > 2 and sys.argv[1] == "_worker":
+    print(json.dumps(_worker(json.loads(sys.argv[2]))))

@@ -1,0 +1,137 @@
+"""Meta-training and meta-testing: shared harness for every method, resume, CLI, learning."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from tcmrl.config import make_train_config
+from tcmrl.data import collect
+from tcmrl.errors import ConfigError
+from tcmrl.methods import METHODS
+from tcmrl.train import Trainer
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory):
+    return collect("point-robot", "quick", out_dir=str(tmp_path_factory.mktemp("d")), progress=False)
+
+
+def _cfg(data, method="tcmrl", **kw):
+    return make_train_config("point-robot", method, preset="tiny", data=data, **{"steps": 30, **kw})
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_trains_and_checkpoints(method, data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, method), str(tmp_path / "run"))
+    before = {k: v.clone() for k, v in tr.encoder.state_dict().items()}
+    logs = tr.train_step()
+    assert all(np.isfinite(v) for v in logs.values())
+    assert any(not torch.equal(before[k], v) for k, v in tr.encoder.state_dict().items())  # encoder learns
+    # every trainable parameter is in an optimiser (the rlkit forks left W out of theirs)
+    in_opt = {id(p) for o in (tr.opt, tr.opt_dual, tr.opt_alpha) for g in o.param_groups for p in g["params"]}
+    for mod in (tr.encoder, tr.method, tr.ac):
+        for name, p in mod.named_parameters():
+            if p.requires_grad:
+                assert id(p) in in_opt, name
+    tr.fit(progress=False)
+    st = torch.load(os.path.join(tmp_path, "run", "checkpoint.pt"), weights_only=True)
+    assert st["step"] == 30
+    saved = json.load(open(tmp_path / "run" / "config.json"))
+    assert saved["method"] == method and saved["steps"] == 30
+
+
+def test_tcmrl_logs_label_case_frequencies(data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, meta_batch=6), str(tmp_path / "r"))
+    logs = tr.train_step()
+    for case in ("all_equal", "two_equal", "all_distinct"):
+        assert 0.2 < logs[f"cm_case_{case}"] < 0.5
+    assert {"L_r", "L_s", "L_Cm", "L_For", "L_Back", "L_Inv", "L_Dm"} <= set(logs)
+
+
+def test_ablation_switches_remove_losses(data_file, tmp_path):
+    from tcmrl.config import VARIANTS
+
+    for variant, missing in [("no-cm", {"L_Cm"}), ("no-cycl", {"L_For", "L_Back", "L_Inv"})]:
+        cfg = make_train_config("point-robot", "tcmrl", preset="tiny", variant=variant, data=data_file)
+        logs = Trainer(cfg, str(tmp_path / variant)).train_step()
+        assert not (missing & set(logs)), variant
+    cfg = make_train_config("point-robot", "tcmrl", preset="tiny", variant="only-inv", data=data_file)
+    logs = Trainer(cfg, str(tmp_path / "oi")).train_step()
+    assert logs["L_For"] == 0 and logs["L_Back"] == 0 and logs["L_Inv"] > 0
+    assert set(VARIANTS) >= {"no-for", "no-back", "no-inv", "only-for", "only-back"}
+
+
+def test_resume_gives_identical_results(data_file, tmp_path):
+    full = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "full"))
+    full.fit(progress=False)
+    part = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part"))
+    part.fit(stop_at=27, progress=False)  # "killed" at 27: the last checkpoint is the one at 20... and 27
+    # simulate a kill after step 27 whose checkpoint never happened: rewind to the step-20 checkpoint
+    part2 = Trainer(_cfg(data_file, steps=20, checkpoint_every=20), str(tmp_path / "part2"))
+    part2.fit(progress=False)
+    resumed = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part2"), resume=True)
+    assert resumed.step == 20
+    resumed.fit(progress=False)
+    for a, b in [(full.encoder, resumed.encoder), (full.ac, resumed.ac), (full.method, resumed.method)]:
+        for (k, v), (_, w) in zip(a.state_dict().items(), b.state_dict().items()):
+            assert torch.equal(v, w), k
+    lines = lambda p: [json.loads(x) for x in open(p / "metrics.jsonl")]  # noqa: E731
+    fa, fb = lines(tmp_path / "full"), lines(tmp_path / "part2")
+    assert [r["step"] for r in fa] == [r["step"] for r in fb]
+    assert [r["loss_q"] for r in fa] == [r["loss_q"] for r in fb]
+    assert part.step == 27
+
+
+def test_run_dir_protection_and_bad_config(data_file, tmp_path):
+    Trainer(_cfg(data_file, steps=2), str(tmp_path / "r")).fit(progress=False)
+    with pytest.raises(ConfigError, match="holds a run already"):
+        Trainer(_cfg(data_file, steps=2), str(tmp_path / "r"))
+    with pytest.raises(ConfigError, match="different config"):
+        Trainer(_cfg(data_file, steps=2, lr=1e-3), str(tmp_path / "r"), resume=True)
+    with pytest.raises(ConfigError, match="nothing to resume"):
+        Trainer(_cfg(data_file), str(tmp_path / "empty"), resume=True)
+    with pytest.raises(ConfigError, match="'K' = 64 exceeds"):
+        Trainer(_cfg(data_file, K=64, ctx_concat=1), str(tmp_path / "k"))
+    with pytest.raises(ConfigError, match="unknown method"):
+        Trainer(make_train_config("point-robot", "nope", data=data_file), str(tmp_path / "m"))
+    with pytest.raises(ConfigError, match="'meta_batch' = 99"):
+        Trainer(_cfg(data_file, meta_batch=99), str(tmp_path / "mb"))
+
+
+def test_cli_train_evaluate_and_errors(data_file, tmp_path, capsys):
+    from tcmrl.cli import main
+
+    run = str(tmp_path / "cli")
+    assert main(["train", "--family", "point-robot", "--method", "focal", "--data", data_file, "--out", run,
+                 "--steps", "5", "--preset", "tiny", "--quiet"]) == 0
+    assert main(["evaluate", run]) == 0
+    res = json.load(open(os.path.join(run, "eval", "results.json")))
+    assert len(res["ood"]["per_task_return"]) == 20 and len(res["id"]["per_task_return"]) == 80
+    assert len(res["ood"]["adaptation_curve"]) == 3
+    ctx = np.load(os.path.join(run, "eval", "contexts.npz"), allow_pickle=False)
+    assert ctx["ood_episode_contexts"].shape == (20, 3, 5) and ctx["offline_contexts"].shape == (100, 10, 5)
+    capsys.readouterr()
+    assert main(["train", "--family", "point-robot", "--method", "nope", "--data", data_file, "--out",
+                 str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown method 'nope'" in err[0]
+    assert main(["train", "--family", "point-robot", "--data", str(tmp_path / "none.h5"), "--out",
+                 str(tmp_path / "y"), "--quiet"]) == 2
+    assert "no such dataset file" in capsys.readouterr().err
+    assert main(["train", "--family", "point-robot", "--data", data_file, "--out", str(tmp_path / "z"),
+                 "--no-cm", "--no-cycl", "--quiet"]) == 2
+
+
+@pytest.mark.slow
+def test_learned_policy_beats_random_on_test_tasks(data_file, tmp_path):
+    """A short TCMRL run on Point-Robot must clearly beat uniform random actions on unseen tasks."""
+    from tcmrl.evaluation import evaluate_run
+
+    cfg = make_train_config("point-robot", "tcmrl", data=data_file, steps=400, meta_batch=8, rl_batch=128,
+                            hidden=64, n_hidden=2, eval_every=0, checkpoint_every=400, log_every=100)
+    Trainer(cfg, str(tmp_path / "learn")).fit(progress=False)
+    res = evaluate_run(str(tmp_path / "learn"), splits=("test",))["ood"]
+    assert res["return"] > res["random_policy_return"] + 4.0, res
