@@ -9,5 +9,5 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[dev,minari]"
+.venv/bin/python -m pip install -q -e ".[dev,minari,ray]"
 echo "tcmrl installed in .venv ($(.venv/bin/python -c 'import tcmrl; print(tcmrl.__version__)'))"

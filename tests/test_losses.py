@@ -11,11 +11,14 @@ from tcmrl.methods.focal import distance_metric_loss
 from tcmrl.methods.tcmrl import characteristic_metric_loss, cyclic_losses, draw_cm_triples, estimator_losses
 from tcmrl.nets import mlp
 
-torch.set_default_dtype(torch.float64)  # exact comparisons; restored below
 
-
-def teardown_module():
-    torch.set_default_dtype(torch.float32)
+@pytest.fixture(autouse=True)
+def float64():
+    """Exact comparisons in double precision, restored afterwards (never leaks into other modules)."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def _grad(fn, *xs):

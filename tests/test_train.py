@@ -130,8 +130,9 @@ def test_learned_policy_beats_random_on_test_tasks(data_file, tmp_path):
     """A short TCMRL run on Point-Robot must clearly beat uniform random actions on unseen tasks."""
     from tcmrl.evaluation import evaluate_run
 
-    cfg = make_train_config("point-robot", "tcmrl", data=data_file, steps=400, meta_batch=8, rl_batch=128,
-                            hidden=64, n_hidden=2, eval_every=0, checkpoint_every=400, log_every=100)
+    cfg = make_train_config("point-robot", "tcmrl", preset="quick", data=data_file)
     Trainer(cfg, str(tmp_path / "learn")).fit(progress=False)
-    res = evaluate_run(str(tmp_path / "learn"), splits=("test",))["ood"]
-    assert res["return"] > res["random_policy_return"] + 4.0, res
+    res = evaluate_run(str(tmp_path / "learn"), splits=("test",), offline=True)["ood"]
+    # measured once (seed 0): online -14.5, offline-context -10.7, random -20.3
+    assert res["return"] > res["random_policy_return"] + 3.0, res
+    assert res["offline_context_return"] > res["random_policy_return"] + 5.0, res

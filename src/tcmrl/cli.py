@@ -169,6 +169,33 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from tcmrl.sweep import load_grid, sweep
+
+    grid = load_grid(args.grid)
+    runs = sweep(grid, backend=args.backend, workers=args.workers)
+    print(f"{len(runs)} trials done; report in {grid['out']}/report/report.md")
+    return 0
+
+
+def cmd_quickstart(args) -> int:
+    from tcmrl.quickstart import quickstart
+
+    quickstart(args.out, seed=args.seed)
+    return 0
+
+
+def cmd_landscape(args) -> int:
+    from tcmrl.analysis.landscape import landscape
+
+    r = landscape(args.run, grid=args.grid, eps=args.eps, seed=args.seed)
+    print(f"{r['method']} on {r['family']}: loss at centre {r['loss_center']:.4g}; sharpness({r['eps']}) "
+          f"{r['sharpness']:.4g}; ring-mean dL {r['ring_mean_dL']}; in-plane Hessian condition number "
+          f"{r['hessian_condition_number']:.4g}; low-loss area {r['low_loss_area_fraction']:.3f}")
+    print(f"wrote {args.run}/landscape/landscape.json, .npz and .png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcmrl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=_version())
@@ -245,6 +272,24 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-tsne", action="store_true")
     rp.set_defaults(func=cmd_report)
 
+    sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")
+    sw.add_argument("grid", help="grid file (JSON), see tcmrl.sweep")
+    sw.add_argument("--backend", default="local", help="local (process pool) | ray")
+    sw.add_argument("--workers", type=int, default=0, help="parallel trials (default: cores)")
+    sw.set_defaults(func=cmd_sweep)
+
+    q = sub.add_parser("quickstart", help="the whole pipeline on Point-Robot in a few minutes")
+    q.add_argument("--out", default="quickstart", help="output folder (default: quickstart)")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=cmd_quickstart)
+
+    la = sub.add_parser("landscape", help="encoder-loss landscape around a trained run (Table 7, Fig. 11)")
+    la.add_argument("run")
+    la.add_argument("--grid", type=int, default=21)
+    la.add_argument("--eps", type=float, default=0.1)
+    la.add_argument("--seed", type=int, default=0)
+    la.set_defaults(func=cmd_landscape)
+
     for register in _LATER_COMMANDS:
         register(sub)
     return p
@@ -256,8 +301,7 @@ def _version() -> str:
     return f"tcmrl {__version__}"
 
 
-# Subcommands defined in their own modules add themselves here (collect, data, train, ...).
-_LATER_COMMANDS: list = []
+_LATER_COMMANDS: list = []  # hook for plug-in subcommands: callables taking the subparsers object
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -93,6 +93,10 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 PRESETS: dict[str, dict] = {
     "peer-equivalent": dict(meta_batch=16, rl_batch=256, ctx_len=0, n_ctx_traj=51, hidden=256, n_hidden=3,
                             latent=20, dual_iters=3, train_dual_without_brac=True),
+    # Reduced, fast-converging config for the quickstart and the CI learning test (NOT the paper's):
+    # small nets, reward scale 5, lr 1e-3 and tau 0.05 so that Q converges in ~1k steps.
+    "quick": dict(steps=1500, hidden=64, n_hidden=2, rl_batch=128, reward_scale=5.0, lr=1e-3, tau=0.05,
+                  eval_every=0, log_every=250, checkpoint_every=500),
     "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, cm_anchor=8, eval_every=0,
                  log_every=10, checkpoint_every=50),
 }

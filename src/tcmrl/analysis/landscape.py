@@ -1,0 +1,139 @@
+"""Loss landscape of the context encoder (paper Appendix I.5, Table 7, Figure 11).
+
+The encoder loss (the method's context objective: TCMRL's full loss, FOCAL's L_Dm) is evaluated on a
+fixed set of meta-batches, on the plane theta + a d1 + b d2 around the trained parameters theta of
+the encoder and the method's modules, with d1, d2 Gaussian directions *filter-normalised* (Li et al.,
+2018: each row of a weight matrix rescaled to the norm of that row of theta; 1-D tensors per tensor).
+
+Reported (``L0`` = loss at the centre, grid over [-1, 1]^2):
+  * sharpness(eps): (max L on the circles of radius eps/2 and eps - L0) / (1 + |L0|)
+  * ring-mean dL(r): mean of L - L0 over the grid points at radius ~r
+  * Hessian condition number at the centre: |lambda_max| / |lambda_min| of the 2x2 in-plane Hessian
+    [d_i^T H d_j], computed exactly with Hessian-vector products
+  * low-loss area fraction: share of the grid with L <= L0 + 0.1 |L0|
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import torch
+
+from tcmrl.methods import ContextBatch
+from tcmrl.nets import ContextEncoder
+
+
+def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list[torch.Tensor]:
+    out = []
+    for p in params:
+        d = torch.randn(p.shape, generator=gen)
+        if p.dim() >= 2:
+            d = d * (p.norm(dim=tuple(range(1, p.dim())), keepdim=True) /
+                     d.norm(dim=tuple(range(1, p.dim())), keepdim=True).clamp(min=1e-12))
+        else:
+            d = d * p.norm() / d.norm().clamp(min=1e-12)
+        out.append(d)
+    return out
+
+
+def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1, seed: int = 0,
+              out_dir: str | None = None) -> dict:
+    from tcmrl.config import load_config
+    from tcmrl.train import Trainer
+
+    cfg = load_config(os.path.join(run_dir, "config.json"))
+    tr = Trainer(cfg, run_dir, resume=True)
+    params = [*tr.encoder.parameters(), *tr.method.parameters()]
+    theta = [p.detach().clone() for p in params]
+    tr.rng = np.random.default_rng(seed)
+    batches = [tr.sample() for _ in range(n_batches)]
+
+    def loss() -> torch.Tensor:
+        total = 0.0
+        for k, (rl, ctx) in enumerate(batches):
+            ctx = dict(ctx)
+            mask = ctx.pop("mask")
+            c_t = tr.encoder(ctx["obs"], ctx["act"], ctx["ctx_rew"], ctx["next_obs"])
+            c_seq = ContextEncoder.aggregate(c_t, mask, 2)
+            b = ContextBatch(c_t, mask, c_seq, ctx, rl, np.random.default_rng([seed, k]), torch.Generator())
+            total = total + tr.method.loss(b)[0]
+        return total / n_batches
+
+    gen = torch.Generator().manual_seed(seed)
+    d1, d2 = _filter_normalised(theta, gen), _filter_normalised(theta, gen)
+
+    # Exact in-plane Hessian at the centre by Hessian-vector products.
+    for p in params:
+        p.requires_grad_(True)
+    g = torch.autograd.grad(loss(), params, create_graph=True)
+    H = np.zeros((2, 2))
+    for i, di in enumerate((d1, d2)):
+        gd = sum((gi * dd).sum() for gi, dd in zip(g, di))
+        hd = torch.autograd.grad(gd, params, retain_graph=True)
+        for j, dj in enumerate((d1, d2)):
+            H[i, j] = float(sum((h * dd).sum() for h, dd in zip(hd, dj)))
+    H = (H + H.T) / 2
+    eig = np.linalg.eigvalsh(H)
+    cond = float(np.abs(eig).max() / max(np.abs(eig).min(), 1e-12))
+
+    axis = np.linspace(-1, 1, grid)
+    L = np.zeros((grid, grid))
+    with torch.no_grad():
+        for i, a in enumerate(axis):
+            for j, b in enumerate(axis):
+                for p, t0, u, v in zip(params, theta, d1, d2):
+                    p.copy_(t0 + a * u + b * v)
+                L[i, j] = float(loss())
+        for p, t0 in zip(params, theta):
+            p.copy_(t0)
+        # sharpness: the loss on circles of radius eps/2 and eps (16 directions each) in the plane
+        ring = []
+        for r in (eps / 2, eps):
+            for phi in np.linspace(0, 2 * np.pi, 16, endpoint=False):
+                a, b = r * np.cos(phi), r * np.sin(phi)
+                for p, t0, u, v in zip(params, theta, d1, d2):
+                    p.copy_(t0 + a * u + b * v)
+                ring.append(float(loss()))
+        for p, t0 in zip(params, theta):
+            p.copy_(t0)
+        L0 = float(loss())
+    A, Bm = np.meshgrid(axis, axis, indexing="ij")
+    R = np.sqrt(A ** 2 + Bm ** 2)
+    step = axis[1] - axis[0]
+    res = {"run": run_dir, "method": cfg.method, "family": cfg.family, "grid": grid, "eps": eps, "loss_center": L0,
+           "sharpness": float((max(ring) - L0) / (1 + abs(L0))),
+           "ring_mean_dL": {f"{r:.2f}": float((L[ring_sel] - L0).mean()) if (ring_sel := np.abs(R - r) < step / 2).any()
+                            else None for r in (0.25, 0.5, 1.0)},
+           "hessian_in_plane": H.tolist(), "hessian_condition_number": cond,
+           "low_loss_area_fraction": float((L <= L0 + 0.1 * abs(L0)).mean())}
+    out_dir = out_dir or os.path.join(run_dir, "landscape")
+    os.makedirs(out_dir, exist_ok=True)
+    np.savez(os.path.join(out_dir, "landscape.npz"), alpha=axis, beta=axis, loss=L)
+    with open(os.path.join(out_dir, "landscape.json"), "w") as fh:
+        json.dump(res, fh, indent=1)
+    _plot(A, Bm, L, res, os.path.join(out_dir, "landscape.png"))
+    return res
+
+
+def _plot(A, B, L, res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(11, 4.5))
+    ax = fig.add_subplot(1, 2, 1)
+    cs = ax.contourf(A, B, L, levels=30, cmap="viridis")
+    fig.colorbar(cs, ax=ax, label="encoder loss")
+    ax.plot(0, 0, "r+", ms=12)
+    ax.set_xlabel("direction 1 (filter-normalised)")
+    ax.set_ylabel("direction 2")
+    ax.set_title(f"{res['method']} on {res['family']}: loss landscape")
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    ax3.plot_surface(A, B, L, cmap="viridis", linewidth=0)
+    ax3.set_title(f"sharpness({res['eps']}) {res['sharpness']:.3g}, cond {res['hessian_condition_number']:.3g}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,60 @@
+"""``tcmrl quickstart``: the whole pipeline on Point-Robot in a few minutes on 2 CPU cores.
+
+1. collect the ``quick`` Point-Robot dataset (per-task behaviour SAC, ~15 s);
+2. train TCMRL and FOCAL with the reduced ``quick`` preset (1,500 steps each, side by side);
+3. meta-test both on the 20 unseen test tasks and the 80 training tasks (Algorithm 2);
+4. write a report folder: returns table, context metrics, t-SNE picture, adaptation curves.
+
+The ``quick`` preset is NOT the paper's configuration (small nets, faster target updates); it shows
+the pipeline working, not the paper's numbers. See docs/results.md for those runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+
+def _train_eval(args):
+    method, data, run, seed = args
+    import torch
+
+    torch.set_num_threads(1)
+    from tcmrl.config import make_train_config
+    from tcmrl.evaluation import evaluate_run
+    from tcmrl.train import CHECKPOINT, Trainer
+
+    if not os.path.exists(os.path.join(run, "eval", "results.json")):
+        cfg = make_train_config("point-robot", method, preset="quick", data=data, seed=seed)
+        Trainer(cfg, run, resume=os.path.exists(os.path.join(run, CHECKPOINT))).fit(progress=False)
+        evaluate_run(run, offline=True)
+    with open(os.path.join(run, "eval", "results.json")) as fh:
+        return json.load(fh)
+
+
+def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
+    from tcmrl.analysis.report import report
+    from tcmrl.data import collect, load
+    from tcmrl.data.info import format_summary, summary
+
+    t0 = time.time()
+    say(f"[1/4] collecting the quick Point-Robot dataset into {out}/data (behaviour SAC per task) ...")
+    data = collect("point-robot", "quick", out_dir=os.path.join(out, "data"), progress=True)
+    say(format_summary(summary(load(data))))
+    say(f"[2/4] training TCMRL and FOCAL side by side (1,500 gradient steps each, 'quick' preset) ... "
+        f"[{time.time() - t0:.0f} s]")
+    runs = {m: os.path.join(out, "runs", m) for m in ("tcmrl", "focal")}
+    with ProcessPoolExecutor(max_workers=2) as ex:
+        results = dict(zip(runs, ex.map(_train_eval, [(m, data, r, seed) for m, r in runs.items()])))
+    say(f"[3/4] meta-tested on 20 unseen test tasks and 80 training tasks [{time.time() - t0:.0f} s]")
+    for m, r in results.items():
+        say(f"  {m:6s} test tasks: return {r['ood']['return']:7.2f} (offline-context protocol "
+            f"{r['ood']['offline_context_return']:.2f}; random policy {r['ood']['random_policy_return']:.2f}; "
+            f"training tasks {r['id']['return']:.2f})")
+    say("  (returns are minus the summed distance to the goal over 20 steps: 0 is perfect, about -20 is "
+        "standing still; the paper reaches -4.7 with its full 50k-step configuration)")
+    path = report(list(runs.values()), os.path.join(out, "report"))
+    say(f"[4/4] report: {path} (tables, context metrics, t-SNE and adaptation plots) [{time.time() - t0:.0f} s]")
+    return path

@@ -1,0 +1,119 @@
+"""``tcmrl sweep GRID.json``: run a grid of families x methods x variants x seeds, then ``report``.
+
+Grid file (JSON)::
+
+    {"out": "runs/grid", "families": ["point-robot"], "methods": ["tcmrl", "focal"],
+     "variants": ["full"], "seeds": [0, 1, 2], "steps": 10000,
+     "data": {"point-robot": "datasets/point-robot-paper.h5"},   # or collect on demand:
+     "collect_profile": "quick", "overrides": {"meta_batch": 16}}
+
+Each trial is ``OUT/<family>/<method>-<variant>/seed<k>``: finished trials (evaluated) are
+skipped, interrupted ones resume from their checkpoint. Backends: ``local`` (a process pool sized
+to the cores, one torch thread per worker) and ``ray`` (Ray tasks, one CPU per trial; the same
+directory layout, so ``report`` reads both).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from concurrent.futures import ProcessPoolExecutor
+
+from tcmrl.errors import ConfigError
+
+GRID_KEYS = {"out", "families", "methods", "variants", "seeds", "steps", "data", "collect_profile", "overrides",
+             "workers"}
+
+
+def load_grid(path: str) -> dict:
+    try:
+        with open(path) as fh:
+            grid = json.load(fh)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read the grid file ({e})") from None
+    bad = sorted(set(grid) - GRID_KEYS)
+    if bad:
+        raise ConfigError(f"{path}: unknown grid field(s) {bad}")
+    for k in ("out", "families", "methods", "seeds"):
+        if k not in grid:
+            raise ConfigError(f"{path}: missing grid field '{k}'")
+    grid.setdefault("variants", ["full"])
+    grid.setdefault("overrides", {})
+    grid.setdefault("data", {})
+    return grid
+
+
+def trials(grid: dict) -> list[dict]:
+    out = []
+    for family, method, variant, seed in itertools.product(grid["families"], grid["methods"], grid["variants"],
+                                                           grid["seeds"]):
+        if method != "tcmrl" and variant != "full":
+            continue  # ablations are TCMRL's
+        run = os.path.join(grid["out"], family, f"{method}-{variant}", f"seed{seed}")
+        out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
+                    "steps": grid.get("steps"), "data": grid["data"].get(family),
+                    "collect_profile": grid.get("collect_profile", "quick"), "overrides": grid["overrides"],
+                    "data_dir": os.path.join(grid["out"], "datasets")})
+    return out
+
+
+def run_trial(t: dict, threads: int = 1) -> str:
+    """Train (or resume) and evaluate one trial; return its run directory. Safe to call again."""
+    import torch
+
+    torch.set_num_threads(threads)
+    from tcmrl.config import make_train_config
+    from tcmrl.data import collect
+    from tcmrl.evaluation import evaluate_run
+    from tcmrl.train import CHECKPOINT, Trainer
+
+    if os.path.exists(os.path.join(t["run"], "eval", "results.json")):
+        return t["run"]
+    data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
+    over = dict(t["overrides"])
+    if t["steps"]:
+        over["steps"] = t["steps"]
+    cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
+    resume = os.path.exists(os.path.join(t["run"], CHECKPOINT))
+    Trainer(cfg, t["run"], resume=resume).fit(progress=False)
+    evaluate_run(t["run"])
+    return t["run"]
+
+
+def _collect_first(grid: dict) -> None:
+    """Datasets are made once, before the trials fan out (parallel trials must not race on them)."""
+    from tcmrl.data import collect
+
+    for fam in grid["families"]:
+        if not grid["data"].get(fam):
+            grid["data"][fam] = collect(fam, grid.get("collect_profile", "quick"),
+                                        out_dir=os.path.join(grid["out"], "datasets"), progress=False)
+
+
+def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str | None = None) -> list[str]:
+    _collect_first(grid)
+    ts = trials(grid)
+    if backend == "local":
+        n = workers or grid.get("workers") or os.cpu_count() or 1
+        if n == 1:
+            runs = [run_trial(t) for t in ts]
+        else:
+            with ProcessPoolExecutor(max_workers=n) as ex:
+                runs = list(ex.map(run_trial, ts))
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("--backend ray needs Ray: pip install 'tcmrl[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(address=os.environ.get("RAY_ADDRESS"), num_cpus=workers or None, include_dashboard=False,
+                     ignore_reinit_error=True, log_to_driver=False)
+        remote = ray.remote(num_cpus=1)(run_trial)
+        runs = ray.get([remote.remote(t) for t in ts])
+    else:
+        raise ConfigError(f"unknown backend '{backend}' (local | ray)")
+    from tcmrl.analysis.report import report
+
+    report(runs, report_dir or os.path.join(grid["out"], "report"))
+    return runs

@@ -1,0 +1,116 @@
+"""Analysis: context metrics against a hand-computed example, t-SNE pictures, report, landscape, sweep."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from tcmrl.analysis.contexts import context_metrics, plot_tsne
+from tcmrl.analysis.report import mean_ci, variant_of
+
+
+def test_context_metrics_hand_computed():
+    # Task 0: (1, 0) and (1, 1); task 1: (0, 2).
+    c = np.array([[1.0, 0.0], [1.0, 1.0], [0.0, 2.0]])
+    m = context_metrics(c, np.array([0, 0, 1]))
+    # intra pair (0, 1): cos = 1/sqrt(2), euclid = 1, l1 = 1
+    assert m["intra_cosine"] == pytest.approx(1 / np.sqrt(2))
+    assert m["intra_euclidean"] == pytest.approx(1.0) and m["intra_l1"] == pytest.approx(1.0)
+    # inter pairs (0, 2): cos 0, euclid sqrt(5), l1 3; (1, 2): cos 1/sqrt(2), euclid sqrt(2), l1 2
+    assert m["inter_cosine"] == pytest.approx((0 + 1 / np.sqrt(2)) / 2)
+    assert m["inter_euclidean"] == pytest.approx((np.sqrt(5) + np.sqrt(2)) / 2)
+    assert m["inter_l1"] == pytest.approx(2.5)
+
+
+def test_tsne_png(tmp_path):
+    rng = np.random.default_rng(0)
+    ids = np.repeat(np.arange(6), 5)
+    c = rng.normal(size=(30, 4)) + ids[:, None]
+    for dim in (2, 3):
+        p = plot_tsne(c, ids, ids >= 4, str(tmp_path / f"t{dim}.png"), dim=dim)
+        assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(p) > 5000
+
+
+def test_bootstrap_ci():
+    m, ci = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+    assert m == 3.5 and 0.5 < ci < 2.0
+    assert mean_ci([2.0]) == (2.0, None)
+    assert mean_ci([2.0, 2.0]) == (2.0, 0.0)
+
+
+def test_variant_naming():
+    from dataclasses import asdict
+
+    from tcmrl.config import make_train_config
+
+    for v in ("full", "no-cm", "no-cycl", "only-inv"):
+        assert variant_of(asdict(make_train_config("point-robot", variant=v))) == v
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    from tcmrl.sweep import load_grid, sweep
+
+    out = tmp_path_factory.mktemp("sweep")
+    grid_path = out / "grid.json"
+    grid_path.write_text(json.dumps({"out": str(out / "runs"), "families": ["point-robot"],
+                                     "methods": ["tcmrl", "focal"], "seeds": [0, 1], "steps": 6,
+                                     "collect_profile": "quick", "overrides": {"meta_batch": 4, "rl_batch": 32,
+                                     "hidden": 16, "n_hidden": 1, "latent": 4, "eval_every": 0}}))
+    runs = sweep(load_grid(str(grid_path)), backend="local", workers=2)
+    return out, runs
+
+
+def test_sweep_local_and_report(tiny_sweep):
+    out, runs = tiny_sweep
+    assert len(runs) == 4 and all(os.path.exists(os.path.join(r, "eval", "results.json")) for r in runs)
+    text = open(out / "runs" / "report" / "report.md").read()
+    assert "| point-robot | tcmrl | 2 |" in text and "| point-robot | focal | 2 |" in text
+    assert "-4.73 ± 0.12" in text  # the paper's value stands beside ours
+    rows = open(out / "runs" / "report" / "table2.csv").read().splitlines()
+    assert rows[0].startswith("family,method,seeds") and len(rows) == 3
+    for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv"):
+        assert os.path.exists(out / "runs" / "report" / f), f
+    # a second sweep skips finished trials
+    mtime = os.path.getmtime(os.path.join(runs[0], "eval", "results.json"))
+    from tcmrl.sweep import run_trial, trials
+
+    grid = json.loads((out / "grid.json").read_text())
+    grid.setdefault("variants", ["full"])
+    grid.setdefault("data", {})
+    assert run_trial(trials(grid)[0]) == runs[0]
+    assert os.path.getmtime(os.path.join(runs[0], "eval", "results.json")) == mtime
+
+
+def test_landscape(tiny_sweep):
+    from tcmrl.analysis.landscape import landscape
+
+    _, runs = tiny_sweep
+    r = landscape(runs[0], grid=5, n_batches=1)
+    assert r["loss_center"] > 0 and r["hessian_condition_number"] >= 1
+    assert 0 < r["low_loss_area_fraction"] <= 1
+    assert os.path.exists(os.path.join(runs[0], "landscape", "landscape.png"))
+
+
+def test_report_errors(tmp_path, capsys):
+    from tcmrl.cli import main
+
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+    bad = tmp_path / "g.json"
+    bad.write_text('{"out": "x", "families": ["point-robot"], "methods": ["tcmrl"], "seeds": [0], "colour": 1}')
+    assert main(["sweep", str(bad)]) == 2
+    assert "unknown grid field(s) ['colour']" in capsys.readouterr().err
+
+
+def test_sweep_ray_backend(tmp_path):
+    pytest.importorskip("ray")
+    from tcmrl.sweep import sweep
+
+    grid = {"out": str(tmp_path / "runs"), "families": ["point-robot"], "methods": ["focal"], "seeds": [0],
+            "steps": 3, "collect_profile": "quick", "data": {}, "variants": ["full"],
+            "overrides": {"meta_batch": 4, "rl_batch": 16, "hidden": 8, "n_hidden": 1, "latent": 3, "eval_every": 0}}
+    runs = sweep(grid, backend="ray", workers=2)
+    assert runs == [str(tmp_path / "runs" / "point-robot" / "focal-full" / "seed0")]
+    assert os.path.exists(os.path.join(runs[0], "eval", "results.json"))
