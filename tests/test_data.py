@@ -73,7 +73,8 @@ def test_behaviour_improves_along_checkpoints(tmp_path):
 
 def test_resume_after_kill_gives_identical_data(tmp_path):
     args = ["--family", "point-robot", "--profile", "quick", "--quiet", "--set", "tasks_per_chunk=20",
-            "--set", "total_steps=600", "--set", "checkpoint_every=200", "--set", "keep_from=200", "--set", "keep_to=600", "--set", "n_traj=2"]
+            "--set", "total_steps=600", "--set", "checkpoint_every=200", "--set", "keep_from=200",
+            "--set", "keep_to=600", "--set", "n_traj=2"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     ref_dir, kill_dir = tmp_path / "ref", tmp_path / "kill"
     cmd = [sys.executable, "-m", "tcmrl.cli", "collect", *args]

@@ -133,7 +133,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
             main[(r["cfg"]["family"], r["cfg"]["method"])].append(r)
     rows = []
     md += ["## Table 2: meta-test returns", "",
-           "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) | random policy (OOD) |",
+           "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) "
+           "| random policy (OOD) |",
            "|---|---|---|---|---|---|---|---|---|"]
     for (family, method), rs in sorted(main.items()):
         ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
@@ -228,7 +229,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
             c, ids, test = z["offline_contexts"], z["offline_task_ids"], z["offline_is_test"]
             # 10 training and 10 test tasks, as the paper's Figure 5
             rng = np.random.default_rng(0)
-            pick = np.concatenate([rng.permutation(np.flatnonzero(~test))[:10], rng.permutation(np.flatnonzero(test))[:10]])
+            pick = np.concatenate([rng.permutation(np.flatnonzero(~test))[:10],
+                                   rng.permutation(np.flatnonzero(test))[:10]])
             path = plot_tsne(c[pick].reshape(-1, c.shape[-1]), np.repeat(ids[pick], c.shape[1]),
                              np.repeat(test[pick], c.shape[1]), os.path.join(out_dir, f"tsne-{family}-{method}.png"),
                              title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)")
