@@ -86,6 +86,15 @@ def test_estimator_losses_match_loop():
         s, gs = _grad(lambda c: slow(c)[k], c_seq)
         torch.testing.assert_close(v, s)
         torch.testing.assert_close(gv[0], gs[0])
+    # a subset of steps equals the loop restricted to those steps
+    steps = torch.tensor([0, 2, 3])
+    keep = torch.zeros(T, dtype=torch.bool)
+    keep[steps] = True
+    full_mask = mask.clone()
+    mask &= keep
+    for k in range(2):
+        v = estimator_losses(r_est, s_est, c_seq, ctx, full_mask, steps)[k]
+        torch.testing.assert_close(v, slow(c_seq)[k])
 
 
 # -- L_Cm (Eq. 5-9) ----------------------------------------------------------------------------

@@ -133,6 +133,6 @@ def test_learned_policy_beats_random_on_test_tasks(data_file, tmp_path):
     cfg = make_train_config("point-robot", "tcmrl", preset="quick", data=data_file)
     Trainer(cfg, str(tmp_path / "learn")).fit(progress=False)
     res = evaluate_run(str(tmp_path / "learn"), splits=("test",), offline=True)["ood"]
-    # measured once (seed 0): online -14.5, offline-context -10.7, random -20.3
+    # measured once (seed 0, 1500 steps): online -14.5, offline-context -10.7, random -20.3; 4000 steps do better
     assert res["return"] > res["random_policy_return"] + 3.0, res
     assert res["offline_context_return"] > res["random_policy_return"] + 5.0, res

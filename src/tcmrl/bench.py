@@ -24,11 +24,16 @@ CACHE = os.environ.get("TCMRL_BENCH_DATA", os.path.join(os.path.expanduser("~"),
 
 
 def bench_data(family: str, data: str | None) -> str:
-    from tcmrl.data import collect
+    """The given dataset, or the family's quick dataset cached under a key of its exact config."""
+    import dataclasses
+    import hashlib
+
+    from tcmrl.data import collect, make_config
 
     if data:
         return data
-    return collect(family, "quick", out_dir=CACHE, progress=False)
+    key = hashlib.sha256(json.dumps(dataclasses.asdict(make_config(family, "quick")), sort_keys=True).encode())
+    return collect(family, "quick", out_dir=os.path.join(CACHE, key.hexdigest()[:12]), progress=False)
 
 
 def sgemm_peak(threads: int, n: int = 2048, reps: int = 10) -> float:

@@ -45,7 +45,7 @@ class TrainConfig:
     target_divergence: float = 0.05
     dual_iters: int = 3  # c_iter
     dual_lr: float = 1e-4
-    dual_gp: float = 5.0  # gradient-penalty weight of the dual critic (BRAC)
+    dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
     train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not
     # -- context objectives (SPEC §4) ------------------------------------------------------
     w_r: float = 1.0
@@ -57,6 +57,7 @@ class TrainConfig:
     use_back: bool = True
     use_inv: bool = True
     K: int = 16  # subtrajectory length of L_Cycl (Table 4)
+    est_steps: int = 64  # L_r/L_s on this many random steps of each sequence (0 = all; point robots: all 20)
     cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
     cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
     cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
@@ -88,14 +89,15 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 }
 
 # Named presets. ``peer-equivalent``: the per-step computation of the field's public TCMRL code at
-# its point-robot defaults (meta-batch 16, 256 RL and ~1024 context transitions per task, 3x256
+# its point-robot defaults (meta-batch 16, 256 RL and ~1024 context transitions per task (2 sequences
+# of 26 chained 20-step trajectories = 1040; one context per sequence, as the public code has one per task), 3x256
 # nets, latent 20, a dual critic trained 3x per step although BRAC is off), for speed comparisons.
 PRESETS: dict[str, dict] = {
-    "peer-equivalent": dict(meta_batch=16, rl_batch=256, ctx_len=0, n_ctx_traj=51, hidden=256, n_hidden=3,
+    "peer-equivalent": dict(meta_batch=16, rl_batch=256, ctx_len=0, n_ctx_traj=2, ctx_concat=26, hidden=256, n_hidden=3,
                             latent=20, dual_iters=3, train_dual_without_brac=True),
     # Reduced, fast-converging config for the quickstart and the CI learning test (NOT the paper's):
     # small nets, reward scale 5, lr 1e-3 and tau 0.05 so that Q converges in ~1k steps.
-    "quick": dict(steps=1500, hidden=64, n_hidden=2, rl_batch=128, reward_scale=5.0, lr=1e-3, tau=0.05,
+    "quick": dict(steps=4000, hidden=64, n_hidden=2, rl_batch=128, reward_scale=5.0, lr=1e-3, tau=0.05,
                   eval_every=0, log_every=250, checkpoint_every=500),
     "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, cm_anchor=8, eval_every=0,
                  log_every=10, checkpoint_every=50),

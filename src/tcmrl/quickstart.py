@@ -1,7 +1,7 @@
 """``tcmrl quickstart``: the whole pipeline on Point-Robot in a few minutes on 2 CPU cores.
 
 1. collect the ``quick`` Point-Robot dataset (per-task behaviour SAC, ~15 s);
-2. train TCMRL and FOCAL with the reduced ``quick`` preset (1,500 steps each, side by side);
+2. train TCMRL and FOCAL with the reduced ``quick`` preset (4,000 steps each, side by side);
 3. meta-test both on the 20 unseen test tasks and the 80 training tasks (Algorithm 2);
 4. write a report folder: returns table, context metrics, t-SNE picture, adaptation curves.
 
@@ -43,7 +43,7 @@ def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
     say(f"[1/4] collecting the quick Point-Robot dataset into {out}/data (behaviour SAC per task) ...")
     data = collect("point-robot", "quick", out_dir=os.path.join(out, "data"), progress=True)
     say(format_summary(summary(load(data))))
-    say(f"[2/4] training TCMRL and FOCAL side by side (1,500 gradient steps each, 'quick' preset) ... "
+    say(f"[2/4] training TCMRL and FOCAL side by side (4,000 gradient steps each, 'quick' preset) ... "
         f"[{time.time() - t0:.0f} s]")
     runs = {m: os.path.join(out, "runs", m) for m in ("tcmrl", "focal")}
     with ProcessPoolExecutor(max_workers=2) as ex:

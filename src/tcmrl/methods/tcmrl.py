@@ -34,10 +34,14 @@ CASES = ("all_equal", "two_equal", "all_distinct")
 # -- L_r, L_s (Eq. 2) ----------------------------------------------------------------------------
 
 
-def estimator_losses(r_est, s_est, c_seq, ctx, mask) -> tuple[torch.Tensor, torch.Tensor]:
-    """Context j of each task predicts the transitions of sequence j+1 (mod J) of that task."""
-    tgt = {k: torch.roll(ctx[k], shifts=-1, dims=1) for k in ("obs", "act", "ctx_rew", "next_obs")}
-    m = torch.roll(mask, shifts=-1, dims=1).float()
+def estimator_losses(r_est, s_est, c_seq, ctx, mask, steps=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Context j of each task predicts the transitions of sequence j+1 (mod J) of that task.
+
+    ``steps``: optional indices along T of the transitions used (an unbiased subsample of the MSE).
+    """
+    sel = (lambda x: x) if steps is None else (lambda x: x[:, :, steps])  # noqa: E731
+    tgt = {k: sel(torch.roll(ctx[k], shifts=-1, dims=1)) for k in ("obs", "act", "ctx_rew", "next_obs")}
+    m = sel(torch.roll(mask, shifts=-1, dims=1)).float()
     c = c_seq[:, :, None, :].expand(*tgt["obs"].shape[:3], c_seq.shape[-1])
     x = torch.cat([tgt["obs"], tgt["act"], c], -1)
     r_hat = r_est(x)
@@ -165,7 +169,10 @@ class TCMRL(ContextMethod):
         c = batch.c_seq.reshape(B * J, z)
         labels = batch.labels
         logs: dict[str, float] = {}
-        l_r, l_s = estimator_losses(self.r_est, self.s_est, batch.c_seq, batch.ctx, batch.mask)
+        steps = None
+        if cfg.est_steps and cfg.est_steps < T:  # long sequences: a random subset of steps
+            steps = torch.as_tensor(np.sort(batch.rng.choice(T, cfg.est_steps, replace=False)))
+        l_r, l_s = estimator_losses(self.r_est, self.s_est, batch.c_seq, batch.ctx, batch.mask, steps)
         total = cfg.w_r * l_r + cfg.w_s * l_s
         logs.update(L_r=l_r.item(), L_s=l_s.item())
         if cfg.w_dm:
