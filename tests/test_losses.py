@@ -230,6 +230,21 @@ def test_cyclic_losses_match_loop(K, T, labels, pad):
         assert abs(cyclic_losses(c, valid, lab, W, inv, K)[0].item()) < 1e-12
 
 
+def test_cyclic_window_subset_matches_loop_on_those_windows():
+    g = torch.Generator().manual_seed(4)
+    N, T, z, K = 4, 10, 3, 3
+    c = torch.randn(N, T, z, generator=g)
+    valid = torch.ones(N, T, dtype=torch.bool)
+    lab = torch.tensor([0, 0, 1, 2])
+    W, inv = torch.randn(z, z, generator=g), mlp(2 * z, z, 4, 1)
+    starts = [1, 4, 7]
+    sub = cyclic_losses(c, valid, lab, W, inv, K, starts=starts)
+    # the loop over all windows, restricted to the chosen starts = the mean of per-window losses
+    per_window = [cyclic_losses(c[:, s:s + K], valid[:, s:s + K], lab, W, inv, K) for s in starts]
+    for k in range(3):
+        torch.testing.assert_close(sub[k], torch.stack([w[k] for w in per_window]).mean())
+
+
 def test_cyclic_k_larger_than_sequence_is_an_error():
     with pytest.raises(ValueError, match="exceeds"):
         cyclic_losses(torch.randn(2, 4, 3), torch.ones(2, 4, dtype=torch.bool), torch.tensor([0, 1]),

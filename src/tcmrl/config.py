@@ -58,6 +58,7 @@ class TrainConfig:
     use_inv: bool = True
     K: int = 16  # subtrajectory length of L_Cycl (Table 4)
     est_steps: int = 64  # L_r/L_s on this many random steps of each sequence (0 = all; point robots: all 20)
+    cycl_windows: int = 64  # L_Cycl on this many random window starts per step (0 = all T-K+1)
     cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
     cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
     cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)

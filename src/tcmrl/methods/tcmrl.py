@@ -127,15 +127,19 @@ def _info_nce(prior, target, W, labels, win_valid) -> torch.Tensor:
     return -torch.where(valid, logp, torch.zeros_like(logp)).sum() / valid.sum().clamp(min=1)
 
 
-def cyclic_losses(c_t, step_valid, labels, W, inv, K: int, use_for=True, use_back=True, use_inv=True):
-    """(L_For, L_Back, L_Inv) on per-transition contexts ``c_t`` (N, T, z), all windows at once."""
+def cyclic_losses(c_t, step_valid, labels, W, inv, K: int, use_for=True, use_back=True, use_inv=True,
+                  starts=None):
+    """(L_For, L_Back, L_Inv) on per-transition contexts ``c_t`` (N, T, z), all windows at once.
+
+    ``starts``: optional subset of window starts t (default all 0..T-K), an unbiased subsample.
+    """
     n, T, z = c_t.shape
     if K > T:
         raise ValueError(f"subtrajectory length K={K} exceeds the context sequence length {T}")
     zero = c_t.sum() * 0.0
     S = F.pad(torch.cumsum(c_t, 1), (0, 0, 1, 0))  # S[:, u] = sum of c^0 .. c^{u-1}
     Mv = F.pad(torch.cumsum(step_valid.float(), 1), (1, 0))
-    t = torch.arange(T - K + 1)
+    t = torch.arange(T - K + 1) if starts is None else torch.as_tensor(starts)
     win_valid = (Mv[:, t + K] - Mv[:, t]) == K  # (N, Tw) every step of the window is real data
     l_for = l_back = l_inv = zero
     if use_for:
@@ -191,9 +195,13 @@ class TCMRL(ContextMethod):
             freq = np.bincount(case, minlength=3) / len(case)
             logs.update({f"cm_case_{name}": float(f) for name, f in zip(CASES, freq)})
         if cfg.w_cycl and (cfg.use_for or cfg.use_back or cfg.use_inv):
+            n_win = T - cfg.K + 1
+            starts = None
+            if cfg.cycl_windows and cfg.cycl_windows < n_win:  # long sequences: a random subset of windows
+                starts = np.sort(batch.rng.choice(n_win, cfg.cycl_windows, replace=False))
             l_for, l_back, l_inv = cyclic_losses(batch.c_t.reshape(B * J, T, z), batch.mask.reshape(B * J, T),
                                                  labels, self.W, self.inv, cfg.K, cfg.use_for, cfg.use_back,
-                                                 cfg.use_inv)
+                                                 cfg.use_inv, starts)
             total = total + cfg.w_cycl * (l_for + l_back + l_inv)
             logs.update(L_For=l_for.item(), L_Back=l_back.item(), L_Inv=l_inv.item())
         return total, logs

@@ -1,0 +1,95 @@
+"""Summaries of a dataset file (``tcmrl data info``) and its export to Minari."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+
+from tcmrl.data.storage import Dataset
+from tcmrl.errors import DataError
+from tcmrl.paper import table9_dataset_returns
+
+
+def summary(ds: Dataset) -> dict:
+    tr = ds.trajectories
+    ret = ds.returns()
+    is_test_traj = ds.is_test[tr["task_id"]]
+    per_ckpt = {int(c): float(ret[tr["checkpoint_id"] == c].mean()) for c in np.unique(tr["checkpoint_id"])}
+    out = {
+        "file": ds.path, "family": ds.family, "profile": ds.profile, "schema_version": 1,
+        "tasks": {"train": int((~ds.is_test).sum()), "test": int(ds.is_test.sum())},
+        "trajectories": ds.n_trajectories, "transitions": int(tr["lengths"].sum()),
+        "horizon": ds.horizon, "obs_dim": ds.obs_dim, "act_dim": ds.act_dim,
+        "terminated_trajectories": int(tr["terminated"].any(1).sum()),
+        "avg_return": {"all": float(ret.mean()), "train": float(ret[~is_test_traj].mean()),
+                       "test": float(ret[is_test_traj].mean())},
+        "avg_return_per_checkpoint": per_ckpt,
+        "paper_table9_avg_return": table9_dataset_returns().get(ds.family),
+        "behaviour": {k: ds.config.get(k) for k in ("mode", "total_steps", "hidden", "n_hidden", "n_traj")},
+        "profile_note": ds.config.get("note", ""),
+        "package_version": ds.meta.get("package_version"), "created": ds.meta.get("created"),
+        "wall_time_s": ds.meta.get("wall_time_s_last_session"),
+    }
+    if ds.has_dense_rewards:
+        out["avg_dense_return"] = float(tr["dense_rewards"].sum(1).mean())
+    return out
+
+
+def format_summary(s: dict) -> str:
+    lines = [f"{s['file']}: {s['family']} / profile '{s['profile']}' (schema {s['schema_version']}, "
+             f"tcmrl {s['package_version']}, created {s['created']})",
+             f"  tasks {s['tasks']['train']} train / {s['tasks']['test']} test; {s['trajectories']} trajectories, "
+             f"{s['transitions']} transitions (H = {s['horizon']}, obs {s['obs_dim']}, act {s['act_dim']}); "
+             f"{s['terminated_trajectories']} end by termination",
+             f"  behaviour: {s['behaviour']}  ({s['profile_note']})",
+             f"  average return: all {s['avg_return']['all']:.2f} | train tasks {s['avg_return']['train']:.2f} | "
+             f"test tasks {s['avg_return']['test']:.2f} | paper Table 9: {s['paper_table9_avg_return']}"]
+    if "avg_dense_return" in s:
+        lines.append(f"  average dense return (critic's reward): {s['avg_dense_return']:.2f}")
+    lines.append("  per behaviour checkpoint (env steps: avg return): " + ", ".join(
+        f"{k}: {v:.2f}" for k, v in s["avg_return_per_checkpoint"].items()))
+    if s.get("wall_time_s") is not None:
+        lines.append(f"  generation wall time (last session): {s['wall_time_s']} s")
+    return "\n".join(lines)
+
+
+def export_minari(ds: Dataset, out_dir: str, tasks=None) -> list[str]:
+    """One Minari dataset per task (``tcmrl/<family>-<profile>/task-NNN-v0``), task parameters in
+    the metadata (JSON). Written under ``out_dir`` (it becomes MINARI_DATASETS_PATH)."""
+    try:
+        import minari
+        from minari.data_collector import EpisodeBuffer
+    except ImportError:
+        raise DataError("Minari export needs the 'minari' package: pip install 'tcmrl[minari]'") from None
+    import gymnasium as gym
+
+    from tcmrl.envs import get_family
+
+    os.makedirs(out_dir, exist_ok=True)
+    os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(out_dir)
+    fam = get_family(ds.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
+    tr = ds.trajectories
+    ids = []
+    for task in (tasks if tasks is not None else range(ds.n_tasks)):
+        rows = np.flatnonzero(tr["task_id"] == task)
+        buffers = []
+        for k, n in enumerate(rows):
+            L = int(tr["lengths"][n])
+            obs = np.concatenate([tr["observations"][n, :L], tr["next_observations"][n, L - 1:L]])
+            buffers.append(EpisodeBuffer(id=k, observations=obs, actions=tr["actions"][n, :L],
+                                         rewards=tr["rewards"][n, :L], terminations=tr["terminated"][n, :L],
+                                         truncations=tr["truncated"][n, :L], infos={}))
+        dataset_id = f"tcmrl/{ds.family}-{ds.profile}/task-{task:03d}-v0"
+        task_params = {k: v[task].tolist() for k, v in ds.task_params.items()}  # JSON-able env spec
+        env = gym.make(fam.env_id, task=task_params)
+        md = minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=env, eval_env=env, algorithm_name=f"tcmrl behaviour SAC ({ds.profile})",
+            author="tcmrl", author_email="n/a", code_permalink="https://pypi.org/project/tcmrl/",
+            description=f"tcmrl {ds.family} task {task} ({'test' if ds.is_test[task] else 'train'}) "
+                        f"from {os.path.basename(ds.path or '')}; task parameters in metadata 'task_params'")
+        md.storage.update_metadata({"task_params": json.dumps(task_params),
+                                    "task_split": "test" if ds.is_test[task] else "train"})
+        ids.append(dataset_id)
+    return ids

@@ -1,0 +1,88 @@
+"""In-memory task data for the trainer: one packed array, batched sampling over tasks.
+
+``TaskData.from_dataset(ds, split="train")`` holds the chosen tasks' trajectories as one packed
+float32 table with a row per (task, trajectory, step), fields side by side. Every sampler draws
+for all tasks of a meta-batch at once (one fancy-index gather), with no Python loop over tasks;
+the returned torch tensors are zero-copy views of the gathered rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from tcmrl.data.storage import Dataset
+
+FIELDS = ("obs", "act", "rew", "ctx_rew", "next_obs", "term")
+
+
+@dataclass
+class TaskData:
+    task_ids: np.ndarray  # dataset task id of each row
+    counts: np.ndarray  # (n_tasks,) trajectories per task
+    lengths: np.ndarray  # (n_tasks, max_traj) valid steps per trajectory
+    packed: np.ndarray  # (n_tasks * max_traj * H, sum of field dims)
+    slices: dict[str, slice]  # field -> its columns in ``packed``
+    max_traj: int
+    horizon: int
+
+    @classmethod
+    def from_dataset(cls, ds: Dataset, split: str = "train", task_ids=None) -> TaskData:
+        """Training tasks by default. ``rew`` is what the critic learns from (dense for the sparse
+        family), ``ctx_rew`` what the context sees (the task's reported reward)."""
+        ids = np.asarray(task_ids if task_ids is not None else ds.task_ids(split))
+        tr = ds.trajectories
+        rows_per_task = [np.flatnonzero(tr["task_id"] == i) for i in ids]
+        counts = np.array([len(r) for r in rows_per_task])
+        m, h = int(counts.max()), ds.horizon
+        # Row table (n_tasks, max_traj); a task with fewer trajectories repeats rows it never samples.
+        table = np.stack([np.resize(r, m) for r in rows_per_task])
+        critic_rew = tr["dense_rewards"] if ds.has_dense_rewards else tr["rewards"]
+        src = {"obs": tr["observations"], "act": tr["actions"], "rew": critic_rew, "ctx_rew": tr["rewards"],
+               "next_obs": tr["next_observations"], "term": tr["terminated"]}
+        cols, slices, c = [], {}, 0
+        for k in FIELDS:
+            a = np.asarray(src[k][table], dtype=np.float32).reshape(len(ids) * m * h, -1)
+            slices[k] = slice(c, c + a.shape[1])
+            c += a.shape[1]
+            cols.append(a)
+        return cls(ids, counts, tr["lengths"][table].astype(np.int64), np.concatenate(cols, 1), slices, m, h)
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.task_ids)
+
+    def field_dims(self) -> dict[str, int]:
+        return {k: s.stop - s.start for k, s in self.slices.items()}
+
+    def _gather(self, flat_idx: np.ndarray) -> dict[str, torch.Tensor]:
+        batch = torch.from_numpy(np.take(self.packed, flat_idx, axis=0))  # take: ~3x faster than a[idx]
+        return {k: batch[..., sl] for k, sl in self.slices.items()}
+
+    def sample_transitions(self, rows, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """``n`` random valid transitions of each task row: dict of (B, n, dim) tensors."""
+        rows = np.asarray(rows)[:, None]
+        u = rng.random((2, rows.shape[0], n), dtype=np.float32)
+        traj = rows * self.max_traj + (u[0] * self.counts.take(rows)).astype(np.int64)
+        t = (u[1] * self.lengths.take(traj)).astype(np.int64)
+        return self._gather(traj * self.horizon + t)
+
+    def sample_windows(self, rows, n_seq: int, length: int | None, rng: np.random.Generator):
+        """``n_seq`` (sub)trajectories of ``length`` steps (default: whole, H) per task row.
+
+        Returns dict of (B, n_seq, L, dim) tensors plus ``mask`` (B, n_seq, L): False past the end of a
+        trajectory shorter than L (early termination). Windows start uniformly where they fit.
+        """
+        L = length or self.horizon
+        rows = np.asarray(rows)[:, None]
+        u = rng.random((2, rows.shape[0], n_seq), dtype=np.float32)
+        traj = rows * self.max_traj + (u[0] * self.counts.take(rows)).astype(np.int64)
+        tlen = self.lengths.take(traj)
+        start = (u[1] * np.maximum(tlen - L + 1, 1)).astype(np.int64)
+        t = start[..., None] + np.arange(L)
+        mask = t < tlen[..., None]
+        out = self._gather((traj * self.horizon)[..., None] + np.minimum(t, self.horizon - 1))
+        out["mask"] = torch.from_numpy(mask)
+        return out

@@ -1,0 +1,219 @@
+"""The offline dataset file: one self-describing HDF5 file per (family, profile). Nothing is pickled.
+
+Layout (schema version 1)::
+
+    /                       attrs: format, schema_version, family, profile, package_version, created,
+                                   obs_dim, act_dim, horizon, n_tasks, config (JSON), split (JSON),
+                                   seeds (JSON), has_dense_rewards
+    /tasks/params/<name>    (n_tasks, *shape) float64   task parameters of every task
+    /tasks/is_test          (n_tasks,) bool             train/test membership
+    /trajectories/<field>   one row per trajectory, padded to the horizon H:
+        observations (N, H, obs) f32, actions (N, H, act) f32, rewards (N, H) f32,
+        dense_rewards (N, H) f32 [sparse family], next_observations (N, H, obs) f32,
+        terminated (N, H) bool, truncated (N, H) bool, lengths (N,) i64,
+        task_id (N,) i64, checkpoint_id (N,) i64 (behaviour-policy env step of the checkpoint)
+    every dataset has attrs["sha256"] of its bytes, checked on load.
+
+Steps at t >= lengths[n] are zero padding.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+import h5py
+import numpy as np
+
+from tcmrl.errors import DataError
+
+FORMAT = "tcmrl-offline-meta-rl"
+SCHEMA_VERSION = 1
+TRAJ_FIELDS = {  # name -> (dtype, trailing shape given obs/act dims)
+    "observations": (np.float32, "obs"), "actions": (np.float32, "act"), "rewards": (np.float32, ""),
+    "next_observations": (np.float32, "obs"), "terminated": (np.bool_, ""), "truncated": (np.bool_, ""),
+}
+OPTIONAL_TRAJ_FIELDS = {"dense_rewards": (np.float32, "")}
+INDEX_FIELDS = {"lengths": np.int64, "task_id": np.int64, "checkpoint_id": np.int64}
+
+
+def sha256(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+@dataclass
+class Dataset:
+    """An offline dataset in memory (numpy). ``trajectories[field]`` rows are trajectories."""
+
+    family: str
+    profile: str
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    task_params: dict[str, np.ndarray]
+    is_test: np.ndarray
+    trajectories: dict[str, np.ndarray]
+    config: dict = field(default_factory=dict)
+    split: dict = field(default_factory=dict)
+    seeds: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)  # package_version, created, ...
+    path: str | None = None
+
+    @property
+    def n_tasks(self) -> int:
+        return int(self.is_test.shape[0])
+
+    @property
+    def n_trajectories(self) -> int:
+        return int(self.trajectories["lengths"].shape[0])
+
+    @property
+    def has_dense_rewards(self) -> bool:
+        return "dense_rewards" in self.trajectories
+
+    def returns(self) -> np.ndarray:
+        """Undiscounted return of every trajectory (the reported reward: sparse for the sparse family)."""
+        return self.trajectories["rewards"].sum(1)
+
+    def task_ids(self, split: str) -> np.ndarray:
+        sel = {"train": ~self.is_test, "test": self.is_test, "all": np.ones_like(self.is_test)}[split]
+        return np.flatnonzero(sel)
+
+
+def _atomic_path(path: str) -> str:
+    return f"{path}.tmp-{os.getpid()}"
+
+
+def save(ds: Dataset, path: str) -> None:
+    """Write ``ds`` to ``path`` atomically (temp file, fsync, rename): a kill never leaves half a file."""
+    validate(ds, path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = _atomic_path(path)
+    from tcmrl import __version__
+
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs.update({
+                "format": FORMAT, "schema_version": SCHEMA_VERSION, "family": ds.family,
+                "profile": ds.profile, "package_version": ds.meta.get("package_version", __version__),
+                "created": ds.meta.get("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
+                "obs_dim": ds.obs_dim, "act_dim": ds.act_dim, "horizon": ds.horizon, "n_tasks": ds.n_tasks,
+                "config": json.dumps(ds.config, sort_keys=True), "split": json.dumps(ds.split),
+                "seeds": json.dumps(ds.seeds), "has_dense_rewards": ds.has_dense_rewards,
+                "meta": json.dumps({k: v for k, v in ds.meta.items() if k not in ("created", "package_version")},
+                                   sort_keys=True),
+            })
+            groups = {"tasks/params": ds.task_params, "tasks": {"is_test": ds.is_test},
+                      "trajectories": ds.trajectories}
+            for gname, arrays in groups.items():
+                g = f.require_group(gname)
+                for name, arr in arrays.items():
+                    d = g.create_dataset(name, data=arr, compression="lzf" if arr.size > 4096 else None)
+                    d.attrs["sha256"] = sha256(arr)
+            f.flush()
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _read(f: h5py.File, key: str, path: str, verify: bool) -> np.ndarray:
+    if key not in f:
+        raise DataError(f"{path}: missing field '{key}'")
+    try:
+        arr = f[key][()]
+    except Exception as e:  # h5py raises OSError/KeyError on damaged chunks
+        raise DataError(f"{path}: field '{key}' cannot be read ({type(e).__name__}: {e})") from None
+    if verify and f[key].attrs.get("sha256") != sha256(arr):
+        raise DataError(f"{path}: field '{key}' fails its checksum (file corrupt or modified)")
+    return arr
+
+
+def load(path: str, family: str | None = None, verify: bool = True) -> Dataset:
+    """Read and validate a dataset file; every problem is a ``DataError`` naming the file and field."""
+    if not os.path.isfile(path):
+        raise DataError(f"{path}: no such dataset file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise DataError(f"{path}: not a readable HDF5 file (truncated or corrupt?): {e}") from None
+    with f:
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in f.attrs.items()}
+        if attrs.get("format") != FORMAT:
+            raise DataError(f"{path}: attribute 'format' is {attrs.get('format')!r}, expected {FORMAT!r}")
+        if attrs.get("schema_version") != SCHEMA_VERSION:
+            raise DataError(f"{path}: attribute 'schema_version' is {attrs.get('schema_version')!r}, "
+                            f"this tcmrl reads version {SCHEMA_VERSION}")
+        for key in ("family", "profile", "obs_dim", "act_dim", "horizon", "n_tasks", "config", "split"):
+            if key not in attrs:
+                raise DataError(f"{path}: missing attribute '{key}'")
+        if family is not None and attrs["family"] != family:
+            raise DataError(f"{path}: attribute 'family' is '{attrs['family']}', expected '{family}'")
+        if "tasks/params" not in f:
+            raise DataError(f"{path}: missing group 'tasks/params'")
+        params = {k: _read(f, f"tasks/params/{k}", path, verify) for k in f["tasks/params"]}
+        is_test = _read(f, "tasks/is_test", path, verify)
+        traj = {k: _read(f, f"trajectories/{k}", path, verify) for k in TRAJ_FIELDS}
+        traj.update({k: _read(f, f"trajectories/{k}", path, verify) for k in INDEX_FIELDS})
+        for k in OPTIONAL_TRAJ_FIELDS:
+            if f"trajectories/{k}" in f:
+                traj[k] = _read(f, f"trajectories/{k}", path, verify)
+        try:
+            meta = json.loads(attrs.get("meta", "{}"))
+            ds = Dataset(family=str(attrs["family"]), profile=str(attrs["profile"]),
+                         obs_dim=int(attrs["obs_dim"]), act_dim=int(attrs["act_dim"]),
+                         horizon=int(attrs["horizon"]), task_params=params, is_test=is_test.astype(bool),
+                         trajectories=traj, config=json.loads(attrs["config"]),
+                         split=json.loads(attrs["split"]), seeds=json.loads(attrs.get("seeds", "{}")),
+                         meta={**meta, "created": str(attrs.get("created", "")),
+                               "package_version": str(attrs.get("package_version", ""))}, path=path)
+        except (ValueError, TypeError) as e:
+            raise DataError(f"{path}: malformed attributes ({e})") from None
+        if int(attrs["n_tasks"]) != ds.n_tasks:
+            raise DataError(f"{path}: attribute 'n_tasks' = {attrs['n_tasks']} but 'tasks/is_test' has "
+                            f"{ds.n_tasks} entries")
+    validate(ds, path)
+    return ds
+
+
+def validate(ds: Dataset, path: str | None = None) -> None:
+    """Shapes, dtypes, value ranges and task coverage; raise ``DataError`` naming the field."""
+    where = path or ds.path or f"dataset[{ds.family}]"
+    tr = ds.trajectories
+    for k in list(TRAJ_FIELDS) + list(INDEX_FIELDS):
+        if k not in tr:
+            raise DataError(f"{where}: missing field 'trajectories/{k}'")
+    n, h = tr["lengths"].shape[0], ds.horizon
+    dims = {"obs": (ds.obs_dim,), "act": (ds.act_dim,), "": ()}
+    for k, (_, kind) in {**TRAJ_FIELDS, **{d: v for d, v in OPTIONAL_TRAJ_FIELDS.items() if d in tr}}.items():
+        want = (n, h, *dims[kind])
+        if tr[k].shape != want:
+            raise DataError(f"{where}: field 'trajectories/{k}' has shape {tr[k].shape}, expected {want}")
+        if tr[k].dtype != np.bool_ and not np.all(np.isfinite(tr[k])):
+            raise DataError(f"{where}: field 'trajectories/{k}' contains NaN or inf")
+    for k in INDEX_FIELDS:
+        if tr[k].shape != (n,):
+            raise DataError(f"{where}: field 'trajectories/{k}' has shape {tr[k].shape}, expected ({n},)")
+    if n == 0:
+        raise DataError(f"{where}: field 'trajectories/lengths' is empty (no trajectories)")
+    if tr["lengths"].min() < 1 or tr["lengths"].max() > h:
+        raise DataError(f"{where}: field 'trajectories/lengths' outside [1, {h}]")
+    tid = tr["task_id"]
+    if tid.min() < 0 or tid.max() >= ds.n_tasks:
+        raise DataError(f"{where}: field 'trajectories/task_id' outside [0, {ds.n_tasks})")
+    missing = np.setdiff1d(np.arange(ds.n_tasks), tid)
+    if missing.size:
+        raise DataError(f"{where}: field 'trajectories/task_id' has no trajectories for tasks "
+                        f"{missing[:10].tolist()}{'...' if missing.size > 10 else ''}")
+    for k, v in ds.task_params.items():
+        if v.shape[0] != ds.n_tasks:
+            raise DataError(f"{where}: field 'tasks/params/{k}' has {v.shape[0]} rows, expected {ds.n_tasks}")
+        if not np.all(np.isfinite(v)):
+            raise DataError(f"{where}: field 'tasks/params/{k}' contains NaN or inf")
+    if ds.is_test.shape != (ds.n_tasks,):
+        raise DataError(f"{where}: field 'tasks/is_test' has shape {ds.is_test.shape}")
