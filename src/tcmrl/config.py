@@ -144,16 +144,23 @@ def check(cfg: TrainConfig) -> None:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
 
 
-def load_config(path: str) -> TrainConfig:
+def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
+    """A JSON object from ``path`` whose keys must all be in ``allowed`` (one clear error otherwise)."""
     try:
         with open(path) as fh:
             raw = json.load(fh)
     except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read config ({e})") from None
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    bad = sorted(set(raw) - names)
+        raise ConfigError(f"{path}: cannot read the {what} file ({e})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the {what} file must hold a JSON object")
+    bad = sorted(set(raw) - allowed)
     if bad:
-        raise ConfigError(f"{path}: unknown config field(s) {bad}")
+        raise ConfigError(f"{path}: unknown {what} field(s) {bad}")
+    return raw
+
+
+def load_config(path: str) -> TrainConfig:
+    raw = read_json_fields(path, {f.name for f in dataclasses.fields(TrainConfig)}, "config")
     cfg = TrainConfig(**raw)
     check(cfg)
     return cfg

@@ -16,7 +16,6 @@ directory layout, so ``report`` reads both).
 from __future__ import annotations
 
 import itertools
-import json
 import os
 from concurrent.futures import ProcessPoolExecutor
 
@@ -27,14 +26,9 @@ GRID_KEYS = {"out", "families", "methods", "variants", "seeds", "steps", "data",
 
 
 def load_grid(path: str) -> dict:
-    try:
-        with open(path) as fh:
-            grid = json.load(fh)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the grid file ({e})") from None
-    bad = sorted(set(grid) - GRID_KEYS)
-    if bad:
-        raise ConfigError(f"{path}: unknown grid field(s) {bad}")
+    from tcmrl.config import read_json_fields
+
+    grid = read_json_fields(path, GRID_KEYS, "grid")
     for k in ("out", "families", "methods", "seeds"):
         if k not in grid:
             raise ConfigError(f"{path}: missing grid field '{k}'")
