@@ -19,7 +19,7 @@ def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float 
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(n_hidden):
-        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]  # in place: no extra activation buffer
         d = hidden
     last = nn.Linear(d, out_dim)
     if out_scale is not None:  # small last layer: outputs start near zero (as rlkit's init_w=3e-3)
@@ -48,7 +48,7 @@ def ensemble_mlp(n_members: int, in_dim: int, out_dim: int, hidden: int, n_hidde
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(n_hidden):
-        layers += [EnsembleLinear(n_members, d, hidden), nn.ReLU()]
+        layers += [EnsembleLinear(n_members, d, hidden), nn.ReLU(inplace=True)]
         d = hidden
     layers.append(EnsembleLinear(n_members, d, out_dim))
     return nn.Sequential(*layers)
