@@ -62,16 +62,17 @@ def _worker(spec: dict) -> dict:
         tr = Trainer(cfg, d)
         for _ in range(spec["warmup"]):
             tr.train_step()
-        with FlopCounterMode(display=False) as fc:
-            tr.train_step()
-        flops = fc.get_total_flops()
         n = spec["steps"]
         t = time.perf_counter()
         for _ in range(n):
             tr.train_step()
         dt = time.perf_counter() - t
-    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt,
-            "peak_rss_gib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+        # peak RSS of the training itself, read before the FLOP counter (which keeps its own records) runs
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+        with FlopCounterMode(display=False) as fc:
+            tr.train_step()
+        flops = fc.get_total_flops()
+    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss}
 
 
 BENCH_CONFIGS = {
