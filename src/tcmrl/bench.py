@@ -36,14 +36,18 @@ def bench_data(family: str, data: str | None) -> str:
     return collect(family, "quick", out_dir=os.path.join(CACHE, key.hexdigest()[:12]), progress=False)
 
 
-def sgemm_peak(threads: int, n: int = 2048, reps: int = 10) -> float:
+def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5) -> float:
+    """Best of ``trials`` timings of ``reps`` float32 n x n matmuls (the machine's practical peak)."""
     torch.set_num_threads(threads)
     a, b = torch.randn(n, n), torch.randn(n, n)
     torch.mm(a, b)
-    t = time.perf_counter()
-    for _ in range(reps):
-        torch.mm(a, b)
-    return 2 * n ** 3 * reps / (time.perf_counter() - t)
+    best = float("inf")
+    for _ in range(trials):
+        t = time.perf_counter()
+        for _ in range(reps):
+            torch.mm(a, b)
+        best = min(best, time.perf_counter() - t)
+    return 2 * n ** 3 * reps / best
 
 
 def _worker(spec: dict) -> dict:
