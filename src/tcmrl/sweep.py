@@ -57,19 +57,24 @@ def run_trial(t: dict, threads: int = 1) -> str:
     import torch
 
     torch.set_num_threads(threads)
-    from tcmrl.config import make_train_config
+    from tcmrl.config import load_config, make_train_config
     from tcmrl.data import collect
     from tcmrl.evaluation import evaluate_run
     from tcmrl.train import CHECKPOINT, Trainer
 
     if os.path.exists(os.path.join(t["run"], "eval", "results.json")):
         return t["run"]
-    data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
-    over = dict(t["overrides"])
-    if t["steps"]:
-        over["steps"] = t["steps"]
-    cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
     resume = os.path.exists(os.path.join(t["run"], CHECKPOINT))
+    if resume:  # an interrupted trial continues with the config it started with (defaults may have moved)
+        cfg = load_config(os.path.join(t["run"], "config.json"))
+        if t["steps"]:
+            cfg.steps = t["steps"]
+    else:
+        data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
+        over = dict(t["overrides"])
+        if t["steps"]:
+            over["steps"] = t["steps"]
+        cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
     Trainer(cfg, t["run"], resume=resume).fit(progress=False)
     evaluate_run(t["run"])
     return t["run"]
