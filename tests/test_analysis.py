@@ -114,3 +114,20 @@ def test_sweep_ray_backend(tmp_path):
     runs = sweep(grid, backend="ray", workers=2)
     assert runs == [str(tmp_path / "runs" / "point-robot" / "focal-full" / "seed0")]
     assert os.path.exists(os.path.join(runs[0], "eval", "results.json"))
+
+
+def test_sweep_resumes_an_interrupted_trial_with_its_saved_config(tiny_sweep, tmp_path):
+    from tcmrl.config import make_train_config
+    from tcmrl.sweep import run_trial
+    from tcmrl.train import Trainer
+
+    out, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    run = str(tmp_path / "t")
+    cfg = make_train_config("point-robot", "focal", preset="tiny", data=data, steps=8, lr=5e-4)
+    Trainer(cfg, run).fit(stop_at=4, progress=False)  # interrupted at step 4, with a non-default lr
+    t = {"family": "point-robot", "method": "focal", "variant": "full", "seed": 0, "run": run, "steps": 8,
+         "data": data, "collect_profile": "quick", "overrides": {}, "data_dir": str(tmp_path)}
+    assert run_trial(t) == run
+    res = json.load(open(os.path.join(run, "eval", "results.json")))
+    assert res["step"] == 8 and json.load(open(os.path.join(run, "config.json")))["lr"] == 5e-4
