@@ -102,6 +102,7 @@ def _plot_curves(groups: dict, out_dir: str) -> list[str]:
                 if len(runs) > 1:
                     half = np.array([mean_ci(curves[:, k])[1] for k in range(curves.shape[1])])
                     ax.fill_between(x, m - half, m + half, alpha=0.25)
+            ax.set_xticks(x)
             ax.set_xlabel("episode (last = deterministic evaluation)")
             ax.set_title(title)
             ax.grid(alpha=0.3)
