@@ -151,6 +151,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     ids, ctx = offline_trajectory_contexts(tr.encoder, all_data, n_offline_contexts, seed=seed)
     arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
     arrays["offline_is_test"] = np.isin(ids, fam.test_tasks)
+    if fam.spec.task_scalar is not None:  # 1-D task summary (goal angle, velocity, ...) for colouring plots
+        arrays["offline_task_scalar"] = np.array([fam.spec.task_scalar(fam.task_params(int(i))) for i in ids])
     tmp = os.path.join(out_dir, f"contexts.tmp-{os.getpid()}.npz")
     np.savez(tmp, **arrays)
     os.replace(tmp, os.path.join(out_dir, "contexts.npz"))

@@ -41,8 +41,12 @@ def tsne_embed(contexts: np.ndarray, dim: int = 2, seed: int = 0) -> np.ndarray:
 
 
 def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, path: str, title: str = "",
-              dim: int = 2, seed: int = 0) -> str:
-    """t-SNE of contexts coloured by task; train tasks as dots, test tasks as crosses. Saves a PNG."""
+              dim: int = 2, seed: int = 0, task_scalar: np.ndarray | None = None, scalar_name: str = "task") -> str:
+    """t-SNE of contexts coloured by task; train tasks as dots, test tasks as crosses. Saves a PNG.
+
+    With ``task_scalar`` (one value per context, e.g. the goal angle) the colour follows that task
+    parameter on a continuous scale, so neighbouring tasks get neighbouring colours.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -50,7 +54,12 @@ def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, p
 
     emb = tsne_embed(contexts, dim, seed)
     uniq = np.unique(task_ids)
-    colour = {t: plt.cm.hsv(k / max(len(uniq), 1)) for k, t in enumerate(uniq)}
+    if task_scalar is not None:
+        lo, hi = float(np.min(task_scalar)), float(np.max(task_scalar))
+        by_task = {t: float(task_scalar[np.flatnonzero(task_ids == t)[0]]) for t in uniq}
+        colour = {t: plt.cm.viridis((v - lo) / max(hi - lo, 1e-12)) for t, v in by_task.items()}
+    else:
+        colour = {t: plt.cm.hsv(k / max(len(uniq), 1)) for k, t in enumerate(uniq)}
     fig = plt.figure(figsize=(6.5, 5.5))
     ax = fig.add_subplot(111, projection="3d" if dim == 3 else None)
     for test, marker, lab in ((False, "o", "train tasks"), (True, "x", "test tasks")):
@@ -60,8 +69,12 @@ def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, p
         cols = [colour[t] for t in task_ids[sel]]
         pts = emb[sel].T
         ax.scatter(*pts, c=cols, marker=marker, s=18 if not test else 30, label=lab, alpha=0.8)
-    ax.set_title(title or f"t-SNE ({dim}-D) of contexts, coloured by task")
+    ax.set_title(title or f"t-SNE ({dim}-D) of contexts, coloured by task", fontsize=9)
     ax.legend(loc="best")
+    if task_scalar is not None:
+        sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(float(np.min(task_scalar)),
+                                                                      float(np.max(task_scalar))))
+        fig.colorbar(sm, ax=ax, label=scalar_name)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.savefig(path, dpi=120)

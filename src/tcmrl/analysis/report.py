@@ -232,9 +232,11 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
             rng = np.random.default_rng(0)
             pick = np.concatenate([rng.permutation(np.flatnonzero(~test))[:10],
                                    rng.permutation(np.flatnonzero(test))[:10]])
+            scal = np.repeat(z["offline_task_scalar"][pick], c.shape[1]) if "offline_task_scalar" in z else None
             path = plot_tsne(c[pick].reshape(-1, c.shape[-1]), np.repeat(ids[pick], c.shape[1]),
                              np.repeat(test[pick], c.shape[1]), os.path.join(out_dir, f"tsne-{family}-{method}.png"),
-                             title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)")
+                             title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)",
+                             task_scalar=scal, scalar_name="task parameter (1-D summary)")
             md.append(f"![t-SNE]({os.path.basename(path)})")
     md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}, K={r['K']}, seed "
                                  f"{r['cfg']['seed']}, step {r['res']['step']})" for r in runs]
