@@ -1,4 +1,4 @@
-"""The ``tcmrl`` command line. Every subcommand has ``--help``; bad input prints one line, exit 2."""
+"""tcmrl: context-based offline meta-RL (TCMRL, FOCAL). Each subcommand has --help; bad input: one line, exit 2."""
 
 from __future__ import annotations
 
