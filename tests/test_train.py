@@ -43,6 +43,17 @@ def test_every_method_trains_and_checkpoints(method, data_file, tmp_path):
     assert saved["method"] == method and saved["steps"] == 30
 
 
+@pytest.mark.parametrize("gp", [0.0, 5.0])
+def test_brac_dual_critic_and_alpha(data_file, tmp_path, gp):
+    tr = Trainer(_cfg(data_file, brac=True, dual_gp=gp, alpha_init=10.0, alpha_lr=0.5), str(tmp_path / f"b{gp}"))
+    dual_before = [p.clone() for p in tr.ac.dual.parameters()]
+    logs = [tr.train_step() for _ in range(3)]
+    assert all(np.isfinite(v) for lg in logs for v in lg.values())
+    assert {"divergence", "alpha"} <= set(logs[-1]) and logs[-1]["alpha"] != 10.0
+    assert 0.0 <= logs[-1]["alpha"] <= tr.cfg.alpha_max
+    assert any(not torch.equal(a, b) for a, b in zip(dual_before, tr.ac.dual.parameters()))
+
+
 def test_tcmrl_logs_label_case_frequencies(data_file, tmp_path):
     tr = Trainer(_cfg(data_file, meta_batch=6), str(tmp_path / "r"))
     logs = tr.train_step()

@@ -122,10 +122,10 @@ class Trainer:
         sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
         a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
 
-        div = None
+        div = pi_out = None
         if cfg.brac or cfg.train_dual_without_brac:
-            with torch.no_grad():
-                a_pi = self.ac.pi(sc, generator=self.gen)[0]
+            pi_out = self.ac.pi(sc, generator=self.gen)  # one policy sample serves D and the actor loss
+            a_pi = pi_out[0].detach()
             for _ in range(cfg.dual_iters):
                 loss_d, div = self.ac.dual_loss(sc, a, a_pi, cfg.dual_gp, self.gen)
                 self.opt_dual.zero_grad(set_to_none=True)
@@ -133,7 +133,7 @@ class Trainer:
                 self.opt_dual.step()
             logs["divergence"] = div.item()
 
-        rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen)
+        rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen, pi_out)
         self.opt.zero_grad(set_to_none=True)
         (method_loss + rl_loss).backward()
         self.opt.step()

@@ -56,14 +56,18 @@ class ActorCritic(nn.Module):
     def act(self, sc: torch.Tensor, deterministic: bool = False, generator=None) -> torch.Tensor:
         return self.pi(sc, deterministic, generator)[0]
 
-    def losses(self, sc, a, r, sc2, terminated, cfg, brac: bool, generator=None) -> tuple[torch.Tensor, dict]:
-        """Sum of L_Q, L_V and L_pi (each network receives only its own gradient); ``sc = [s, c]``."""
+    def losses(self, sc, a, r, sc2, terminated, cfg, brac: bool, generator=None,
+               pi_out=None) -> tuple[torch.Tensor, dict]:
+        """Sum of L_Q, L_V and L_pi (each network receives only its own gradient); ``sc = [s, c]``.
+
+        ``pi_out``: a policy sample ``self.pi(sc)`` already drawn this step (shared with the dual critic).
+        """
         with torch.no_grad():
             y = cfg.reward_scale * r + cfg.gamma * (1.0 - terminated) * self.vf_target(sc2).squeeze(-1)
         q_data = self.q(sc, a)
         loss_q = ((q_data - y) ** 2).mean(-1).sum()
 
-        a_pi, logp, mean, log_std = self.pi(sc, generator=generator)
+        a_pi, logp, mean, log_std = pi_out if pi_out is not None else self.pi(sc, generator=generator)
         self.qf.requires_grad_(False)
         self.dual.requires_grad_(False)
         q_pi = self.q(sc, a_pi).min(0).values
