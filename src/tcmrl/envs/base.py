@@ -98,7 +98,8 @@ class Family:
         else:
             raise TaskError(f"unknown split '{split}' (expected 'random' or 'interpolate')")
         self.test_tasks: list[int] = [int(i) for i in test]
-        self.train_tasks: list[int] = [i for i in range(spec.n_tasks) if i not in set(self.test_tasks)]
+        test_set = set(self.test_tasks)
+        self.train_tasks: list[int] = [i for i in range(spec.n_tasks) if i not in test_set]
 
     # -- static facts ---------------------------------------------------------------------------
     name = property(lambda self: self.spec.name)
