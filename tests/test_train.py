@@ -79,8 +79,8 @@ def test_resume_gives_identical_results(data_file, tmp_path):
     full = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "full"))
     full.fit(progress=False)
     part = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part"))
-    part.fit(stop_at=27, progress=False)  # "killed" at 27: the last checkpoint is the one at 20... and 27
-    # simulate a kill after step 27 whose checkpoint never happened: rewind to the step-20 checkpoint
+    part.fit(stop_at=27, progress=False)  # an interrupted run stops wherever it is (here at step 27)
+    # A kill between checkpoints leaves only the step-20 checkpoint: build exactly that state, then resume.
     part2 = Trainer(_cfg(data_file, steps=20, checkpoint_every=20), str(tmp_path / "part2"))
     part2.fit(progress=False)
     resumed = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part2"), resume=True)

@@ -105,7 +105,7 @@ ABLATION_FLAGS = {"no_cm": "no-cm", "no_cycl": "no-cycl", "no_for": "no-for", "n
 
 
 def cmd_train(args) -> int:
-    from tcmrl.config import VARIANTS, make_train_config
+    from tcmrl.config import make_train_config
     from tcmrl.train import Trainer
 
     overrides = _parse_overrides(args.set)
@@ -120,7 +120,6 @@ def cmd_train(args) -> int:
             overrides[k] = getattr(args, k)
     cfg = make_train_config(args.family, args.method, preset=args.preset or "", variant=variant, data=args.data,
                             **overrides)
-    assert variant in VARIANTS
     trainer = Trainer(cfg, args.out, resume=args.resume)
     summary = trainer.fit(progress=not args.quiet)
     print(f"trained {cfg.method} on {cfg.family} ({variant}) to step {summary['step']}: "
