@@ -14,7 +14,19 @@ from torch import nn
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
-def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float | None = None) -> nn.Sequential:
+class MLP(nn.Sequential):
+    """A Sequential that runs on the rows of a 2-D view of its input, whatever its leading dims.
+
+    On a >2-D input nn.Linear returns a view of its matmul, and an in-place ReLU on a view makes
+    autograd rebuild the whole tensor in backward (CopySlices: an extra zeroed copy per layer).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        return super().forward(x.reshape(-1, x.shape[-1])).reshape(*lead, -1)
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float | None = None) -> MLP:
     """``n_hidden`` ReLU layers of width ``hidden`` then a linear output layer."""
     layers: list[nn.Module] = []
     d = in_dim
@@ -26,7 +38,7 @@ def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float 
         nn.init.uniform_(last.weight, -out_scale, out_scale)
         nn.init.uniform_(last.bias, -out_scale, out_scale)
     layers.append(last)
-    return nn.Sequential(*layers)
+    return MLP(*layers)
 
 
 class EnsembleLinear(nn.Module):
