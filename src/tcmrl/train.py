@@ -72,10 +72,12 @@ class Trainer:
             self.encoder = ContextEncoder(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden)
             self.ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
             self.method = get_method(cfg.method)(cfg, obs_dim, act_dim)
-        self.opt = torch.optim.Adam([*self.encoder.parameters(), *self.method.parameters(),
-                                     *self.ac.rl_parameters()], lr=cfg.lr)
-        self.opt_dual = torch.optim.Adam(self.ac.dual.parameters(), lr=cfg.dual_lr)
-        self.opt_alpha = torch.optim.Adam([self.ac.alpha], lr=cfg.alpha_lr)
+        # fused: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
+        # point-robot step on 2 cores, measured)
+        adam = lambda params, lr: torch.optim.Adam(params, lr=lr, fused=True)  # noqa: E731
+        self.opt = adam([*self.encoder.parameters(), *self.method.parameters(), *self.ac.rl_parameters()], cfg.lr)
+        self.opt_dual = adam(self.ac.dual.parameters(), cfg.dual_lr)
+        self.opt_alpha = adam([self.ac.alpha], cfg.alpha_lr)
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = 0
