@@ -147,3 +147,12 @@ def test_learned_policy_beats_random_on_test_tasks(data_file, tmp_path):
     # measured once (seed 0, 1500 steps): online -14.5, offline-context -10.7, random -20.3; 4000 steps do better
     assert res["return"] > res["random_policy_return"] + 3.0, res
     assert res["offline_context_return"] > res["random_policy_return"] + 5.0, res
+
+
+def test_bench_overhead_times_both_methods(data_file):
+    from tcmrl import bench
+
+    res = bench.bench_overhead("point-robot", threads=1, steps=1, rounds=1, data=data_file)
+    assert set(res["step_s"]) == {"tcmrl", "focal"} and all(t > 0 for t in res["step_s"].values())
+    assert res["overhead"] == pytest.approx(res["step_s"]["tcmrl"] / res["step_s"]["focal"] - 1)
+    assert "over FOCAL" in bench.format_overhead(res)

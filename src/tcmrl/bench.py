@@ -3,7 +3,10 @@
 bench train: for each requested config, in a fresh subprocess (so peak memory is its own), time
 gradient steps and report steps/s, peak RSS, the FLOPs of one step (counted by
 ``torch.utils.flop_counter`` from the matmul shapes, forward and backward) and the achieved FLOP/s,
-next to a torch sgemm peak measured in the same run with the same thread count.
+next to a torch sgemm peak (2048³ float32) measured in the same subprocess right before and after
+the timed steps, with the same thread count.
+
+bench overhead: TCMRL's step time over FOCAL's, both in one process, in alternating blocks.
 
 bench eval: meta-test all test tasks as one batch versus a per-task sequential loop (the same code
 with one task per call), both measured here.
@@ -36,10 +39,12 @@ def bench_data(family: str, data: str | None) -> str:
     return collect(family, "quick", out_dir=os.path.join(CACHE, key.hexdigest()[:12]), progress=False)
 
 
-def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5) -> float:
-    """Best of ``trials`` timings of ``reps`` float32 n x n matmuls (the machine's practical peak)."""
+def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5, shape: tuple | None = None) -> float:
+    """Best of ``trials`` timings of ``reps`` float32 matmuls: n x n by default (the machine's practical
+    peak), or ``shape`` = (m, k, n) for one layer's (m, k) @ (k, n)."""
     torch.set_num_threads(threads)
-    a, b = torch.randn(n, n), torch.randn(n, n)
+    m, k, n = shape or (n, n, n)
+    a, b = torch.randn(m, k), torch.randn(k, n)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(trials):
@@ -47,7 +52,12 @@ def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5) -> f
         for _ in range(reps):
             torch.mm(a, b)
         best = min(best, time.perf_counter() - t)
-    return 2 * n ** 3 * reps / best
+    return 2 * m * k * n * reps / best
+
+
+# The hidden-layer matmul of the RL batch at the default config (16 tasks x 256 transitions, width 256):
+# the shape most of a step's FLOPs run in, timed alone, as a roofline for the whole step.
+LAYER_SHAPE = (4096, 256, 256)
 
 
 def _worker(spec: dict) -> dict:
@@ -59,7 +69,10 @@ def _worker(spec: dict) -> dict:
     from tcmrl.config import make_train_config
     from tcmrl.train import Trainer
 
-    torch.set_num_threads(spec["threads"])
+    # The sgemm peak right before and after the timed steps (best of both): this machine's speed drifts
+    # by tens of percent over minutes (other tenants), so one peak per run misstates the share. The first
+    # is taken before the trainer exists so that its buffers do not add to the training's peak RSS.
+    peak = sgemm_peak(spec["threads"])
     cfg = make_train_config(spec["family"], spec["method"], preset=spec.get("preset", ""), data=spec["data"],
                             eval_every=0, **spec.get("overrides", {}))
     with tempfile.TemporaryDirectory() as d:
@@ -73,10 +86,12 @@ def _worker(spec: dict) -> dict:
         dt = time.perf_counter() - t
         # peak RSS of the training itself, read before the FLOP counter (which keeps its own records) runs
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
+        peak = max(peak, sgemm_peak(spec["threads"]))
         with FlopCounterMode(display=False) as fc:
             tr.train_step()
         flops = fc.get_total_flops()
-    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss}
+    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss,
+            "sgemm_peak_flops": peak}
 
 
 BENCH_CONFIGS = {
@@ -90,7 +105,8 @@ BENCH_CONFIGS = {
 
 
 def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: dict | None = None) -> dict:
-    res = {"threads": threads, "sgemm_peak_flops": sgemm_peak(threads), "configs": {}}
+    res = {"threads": threads, "sgemm_peak_flops": sgemm_peak(threads),
+           "layer_sgemm_flops": sgemm_peak(threads, reps=20, shape=LAYER_SHAPE), "configs": {}}
     for name in names:
         family, method, preset, overrides = BENCH_CONFIGS[name]
         spec = {"family": family, "method": method, "preset": preset, "overrides": overrides, "threads": threads,
@@ -98,9 +114,42 @@ def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: d
         out = subprocess.run([sys.executable, "-m", "tcmrl.bench", "_worker", json.dumps(spec)], check=True,
                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
         r = json.loads(out.stdout.strip().splitlines()[-1])
-        r["fraction_of_sgemm_peak"] = r["achieved_flops"] / res["sgemm_peak_flops"]
+        r["fraction_of_sgemm_peak"] = r["achieved_flops"] / r["sgemm_peak_flops"]
         res["configs"][name] = r
     return res
+
+
+def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None) -> dict:
+    """TCMRL's step time over FOCAL's at the same config: both trainers in one process, timed in
+    alternating blocks of ``steps`` steps so that drift of the machine's speed hits both alike; the
+    ratio of the fastest block of each."""
+    import tempfile
+
+    from tcmrl.config import make_train_config
+    from tcmrl.train import Trainer
+
+    torch.set_num_threads(threads)
+    path = bench_data(family, data)
+    best = {}
+    with tempfile.TemporaryDirectory() as d:
+        trs = {m: Trainer(make_train_config(family, m, data=path, eval_every=0), os.path.join(d, m))
+               for m in ("tcmrl", "focal")}
+        for tr in trs.values():
+            for _ in range(3):
+                tr.train_step()
+        for _ in range(rounds):
+            for m, tr in trs.items():
+                t = time.perf_counter()
+                for _ in range(steps):
+                    tr.train_step()
+                best[m] = min(best.get(m, float("inf")), (time.perf_counter() - t) / steps)
+    return {"family": family, "threads": threads, "step_s": best, "overhead": best["tcmrl"] / best["focal"] - 1}
+
+
+def format_overhead(res: dict) -> str:
+    b = res["step_s"]
+    return (f"{res['family']}: TCMRL {1e3 * b['tcmrl']:.1f} ms/step, FOCAL {1e3 * b['focal']:.1f} ms/step -> "
+            f"TCMRL costs {100 * res['overhead']:+.1f}% over FOCAL")
 
 
 def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all")) -> dict:
@@ -130,11 +179,14 @@ def bench_eval(family: str, threads: int, data: str | None = None, splits=("test
 
 
 def format_train(res: dict) -> str:
-    lines = [f"torch sgemm peak ({res['threads']} threads, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s"]
+    m, k, n = LAYER_SHAPE
+    lines = [f"torch sgemm peak ({res['threads']} threads, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s; "
+             f"one {m}x{k} @ {k}x{n} layer matmul alone: {res['layer_sgemm_flops'] / 1e9:.1f} GFLOP/s"]
     for name, r in res["configs"].items():
         lines.append(f"{name:24s} {r['steps_per_s']:6.2f} steps/s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
                      f"{r['flops_per_step'] / 1e9:7.2f} GFLOP/step  {r['achieved_flops'] / 1e9:6.1f} GFLOP/s "
-                     f"({100 * r['fraction_of_sgemm_peak']:.0f}% of sgemm peak)")
+                     f"({100 * r['fraction_of_sgemm_peak']:.0f}% of the sgemm peak {r['sgemm_peak_flops'] / 1e9:.0f} "
+                     "measured around it)")
     return "\n".join(lines)
 
 

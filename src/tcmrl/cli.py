@@ -154,6 +154,9 @@ def cmd_bench(args) -> int:
             raise TcmrlError(f"unknown bench config(s) {bad}; choose from {sorted(bench.BENCH_CONFIGS)}")
         res = bench.bench_train(names, threads, args.steps, args.warmup)
         print(json.dumps(res, indent=1) if args.json else bench.format_train(res))
+    elif args.bench_command == "overhead":
+        res = bench.bench_overhead(args.family, threads, args.steps, args.rounds, args.data)
+        print(json.dumps(res, indent=1) if args.json else bench.format_overhead(res))
     else:
         res = bench.bench_eval(args.family, threads, args.data)
         print(json.dumps(res, indent=1) if args.json else bench.format_eval(res))
@@ -258,6 +261,13 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--warmup", type=int, default=3)
     bt.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
     bt.add_argument("--json", action="store_true")
+    bo = bsub.add_parser("overhead", help="TCMRL's step time over FOCAL's (alternating blocks, one process)")
+    bo.add_argument("--family", default="point-robot")
+    bo.add_argument("--data", help="dataset file (default: a cached quick collection)")
+    bo.add_argument("--steps", type=int, default=20, help="steps per block")
+    bo.add_argument("--rounds", type=int, default=5)
+    bo.add_argument("--threads", type=int, default=0)
+    bo.add_argument("--json", action="store_true")
     be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")
     be.add_argument("--family", default="point-robot")
     be.add_argument("--data", help="dataset file (default: a cached quick collection)")
