@@ -76,7 +76,7 @@ def run_trial(t: dict, threads: int = 1) -> str:
             over["steps"] = t["steps"]
         cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
     Trainer(cfg, t["run"], resume=resume).fit(progress=False)
-    evaluate_run(t["run"])
+    evaluate_run(t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
 
 
