@@ -91,6 +91,15 @@ def test_landscape(tiny_sweep):
     assert r["loss_center"] > 0 and r["hessian_condition_number"] >= 1
     assert 0 < r["low_loss_area_fraction"] <= 1
     assert os.path.exists(os.path.join(runs[0], "landscape", "landscape.png"))
+    # the report picks it up as Table 7, for the runs that have it
+    from tcmrl.analysis.report import report
+
+    out = os.path.join(os.path.dirname(runs[0]), "report-with-landscape")
+    text = open(report(runs, out, tsne=False)).read()
+    assert "## Table 7" in text and f"{r['sharpness']:.4f}" in text
+    method = json.load(open(os.path.join(runs[0], "config.json")))["method"]
+    assert os.path.exists(os.path.join(out, f"landscape-point-robot-{method}.png"))
+    assert "| offline-context OOD / ID |" in text
 
 
 def test_report_errors(tmp_path, capsys):

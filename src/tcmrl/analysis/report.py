@@ -3,7 +3,8 @@
 Runs are grouped by (family, method, variant[, K]). Each cell is the mean over seeds ± the half-width
 of a 95% bootstrap confidence interval of the mean (``scipy.stats.bootstrap``, percentile method,
 10,000 resamples; with one seed there is no interval and the cell says so). Writes ``report.md``,
-one CSV per table, adaptation-curve plots (Figure 9) and a t-SNE picture per (family, method).
+one CSV per table, adaptation-curve plots (Figure 9), a t-SNE picture per (family, method), and
+Table 7 / Figure 11 from the runs that hold ``tcmrl landscape`` results.
 """
 
 from __future__ import annotations
@@ -75,10 +76,54 @@ def load_runs(paths: list[str]) -> list[dict]:
 
 
 def _write_csv(path: str, header: list[str], rows: list[list]) -> None:
-    with open(path, "w", newline="") as fh:
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _landscape_table(main: dict, out_dir: str) -> list[str]:
+    """Table 7 / Figure 11 from the runs that have ``tcmrl landscape`` results (mean over those seeds)."""
+    import shutil
+
+    md, rows = [], []
+    for (family, method), rs in sorted(main.items()):
+        found = [(r, os.path.join(r["path"], "landscape")) for r in rs]
+        found = [(r, d) for r, d in found if os.path.exists(os.path.join(d, "landscape.json"))]
+        if not found:
+            continue
+        ls = []
+        for _, d in found:
+            with open(os.path.join(d, "landscape.json")) as fh:
+                ls.append(json.load(fh))
+        radii = sorted(ls[0]["ring_mean_dL"])
+        keys = ("loss_center", "sharpness", "hessian_condition_number", "low_loss_area_fraction")
+        a = {k: float(np.mean([x[k] for x in ls])) for k in keys}
+        rv = {k: [x["ring_mean_dL"][k] for x in ls if x["ring_mean_dL"][k] is not None] for k in radii}
+        ring = " / ".join(f"{np.mean(rv[k]):.3f}" if rv[k] else "n/a" for k in radii)  # None: grid too coarse
+        md.append(f"| {family} | {method} | {len(ls)} | {a['loss_center']:.4g} | {a['sharpness']:.4f} | {ring} | "
+                  f"{a['hessian_condition_number']:.3f} | {a['low_loss_area_fraction']:.3f} |")
+        rows.append([family, method, len(ls)] + [a[k] for k in keys])
+        png = os.path.join(found[0][1], "landscape.png")
+        if os.path.exists(png):
+            name = f"landscape-{family}-{method}.png"
+            shutil.copyfile(png, os.path.join(out_dir, name))
+            md.append(f"![landscape {method}]({name})")
+    if not rows:
+        return []
+    _write_csv(os.path.join(out_dir, "table7.csv"), ["family", "method", "runs", "loss_center", "sharpness",
+                                                     "hessian_condition_number", "low_loss_area_fraction"], rows)
+    eps, grid = ls[0]["eps"], ls[0]["grid"]
+    table = [r for r in md if r.startswith("|")]
+    figs = [r for r in md if r.startswith("!")]
+    return (["", f"## Table 7 / Figure 11: loss landscape of the encoder loss (`tcmrl landscape RUN`, grid "
+             f"{grid}×{grid})", "", "Each method's own encoder loss (TCMRL: the full objective; FOCAL: L_Dm), so "
+             "absolute values are not comparable across methods; sharpness within ε = "
+             f"{eps} is relative to 1 + |L0|.", "",
+             f"| family | method | runs | L0 | sharpness | ring-mean ΔL r = {' / '.join(radii)} | in-plane Hessian "
+             "cond. | low-loss area |", "|---|---|---|---|---|---|---|---|"] + table + [""] + figs)
 
 
 def _plot_curves(groups: dict, out_dir: str) -> list[str]:
@@ -135,8 +180,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     rows = []
     md += ["## Table 2: meta-test returns", "",
            "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) "
-           "| random policy (OOD) |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "| random policy (OOD) | offline-context OOD / ID |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for (family, method), rs in sorted(main.items()):
         ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
         rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
@@ -144,8 +189,11 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         p_id = paper.get((family, "id", PAPER_METHOD.get(method, method)))
         pf = lambda p: f"{p[0]:.2f} ± {p[1]:.2f}" if p else "n/a"  # noqa: E731
         steps = sorted({r["res"]["step"] for r in rs})
+        off = "n/a"
+        if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
+            off = " / ".join(fmt(*mean_ci([r["res"][t]["offline_context_return"] for r in rs])) for t in ("ood", "id"))
         md.append(f"| {family} | {method} | {len(rs)} | {'/'.join(map(str, steps))} | {fmt(*ood)} | {pf(p_ood)} | "
-                  f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} |")
+                  f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} | {off} |")
         rows.append([family, method, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
                      p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
@@ -238,9 +286,12 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                              title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)",
                              task_scalar=scal, scalar_name="task parameter (1-D summary)")
             md.append(f"![t-SNE]({os.path.basename(path)})")
+    md += _landscape_table(main, out_dir)
     md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}, K={r['K']}, seed "
                                  f"{r['cfg']['seed']}, step {r['res']['step']})" for r in runs]
     text = "\n".join(md) + "\n"
-    with open(os.path.join(out_dir, "report.md"), "w") as fh:
+    path = os.path.join(out_dir, "report.md")
+    with open(f"{path}.tmp-{os.getpid()}", "w") as fh:
         fh.write(text)
-    return os.path.join(out_dir, "report.md")
+    os.replace(f"{path}.tmp-{os.getpid()}", path)
+    return path
