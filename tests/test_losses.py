@@ -260,3 +260,35 @@ def test_info_nce_of_perfectly_separated_tasks_is_small():
                                      use_inv=False)
     assert l_for.item() < 1e-6 and l_back.item() < 1e-6
     assert math.isfinite(l_for.item())
+
+
+def test_adam_matches_torch_fused_adam_and_shares_its_state_dict():
+    from tcmrl.optim import Adam
+
+    torch.manual_seed(0)
+    ref_params = [torch.randn(5, 3, requires_grad=True), torch.randn(3, requires_grad=True)]
+    ours_params = [p.detach().clone().requires_grad_(True) for p in ref_params]
+    ref, ours = torch.optim.Adam(ref_params, lr=1e-2, fused=True), Adam(ours_params, lr=1e-2)
+    for step in range(4):
+        g = [torch.randn_like(p) for p in ref_params]
+        for ps, opt in ((ref_params, ref), (ours_params, ours)):
+            opt.zero_grad()
+            for p, gg in zip(ps, g):
+                if step or p.dim() == 2:  # the bias gets no gradient on the first step (lazy state)
+                    p.grad = gg.clone()
+            opt.step()
+        for a, b in zip(ref_params, ours_params):
+            assert torch.equal(a, b)
+    # state dicts travel both ways and continue identically
+    again = Adam([p.detach().clone().requires_grad_(True) for p in ref_params], lr=1e-2)
+    again.load_state_dict(ref.state_dict())
+    ref.load_state_dict(ours.state_dict())
+    g = [torch.randn_like(p) for p in ref_params]
+    for ps, opt in ((ref_params, ref), (again.params, again)):
+        for p, gg in zip(ps, g):
+            p.grad = gg.clone()
+        opt.step()
+    for a, b in zip(ref_params, again.params):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="state for 2 parameters, this optimiser has 3"):
+        Adam([torch.zeros(1, requires_grad=True)] * 3, lr=1.0).load_state_dict(ref.state_dict())

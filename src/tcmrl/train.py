@@ -6,7 +6,8 @@ One gradient step on a meta-batch of B distinct training tasks:
      masked means (Eq. 1);
   3. the method's loss on the contexts (TCMRL: Eq. 2, 9, 15 and 20; FOCAL: Eq. 20);
   4. BRAC: the dual critic D takes ``dual_iters`` steps; then the SAC losses with c_i detached;
-  5. one backward of (method loss + SAC losses), one Adam step; alpha and the V target follow.
+  5. backward of the method loss (right after step 3, freeing the encoder's graph early), backward of
+     the SAC losses, one Adam step for both; alpha and the V target follow.
 
 ``Trainer(cfg, run_dir).fit()`` writes ``config.json``, ``metrics.jsonl``/``.csv``, TensorBoard
 under ``tb/``, and ``checkpoint.pt`` (atomic) every ``checkpoint_every`` steps; ``resume=True``
@@ -33,6 +34,7 @@ from tcmrl.errors import ConfigError
 from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
 from tcmrl.nets import ContextEncoder
+from tcmrl.optim import Adam
 from tcmrl.rl import ActorCritic
 
 CHECKPOINT = "checkpoint.pt"
@@ -72,12 +74,11 @@ class Trainer:
             self.encoder = ContextEncoder(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden)
             self.ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
             self.method = get_method(cfg.method)(cfg, obs_dim, act_dim)
-        # fused: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
-        # point-robot step on 2 cores, measured)
-        adam = lambda params, lr: torch.optim.Adam(params, lr=lr, fused=True)  # noqa: E731
-        self.opt = adam([*self.encoder.parameters(), *self.method.parameters(), *self.ac.rl_parameters()], cfg.lr)
-        self.opt_dual = adam(self.ac.dual.parameters(), cfg.dual_lr)
-        self.opt_alpha = adam([self.ac.alpha], cfg.alpha_lr)
+        # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
+        # point-robot step on 2 cores, measured), and none of torch.optim's import cost (tcmrl/optim.py)
+        self.opt = Adam([*self.encoder.parameters(), *self.method.parameters(), *self.ac.rl_parameters()], cfg.lr)
+        self.opt_dual = Adam(self.ac.dual.parameters(), cfg.dual_lr)
+        self.opt_alpha = Adam([self.ac.alpha], cfg.alpha_lr)
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = 0
@@ -117,6 +118,11 @@ class Trainer:
         c_seq = ContextEncoder.aggregate(c_t, mask, 2)
         c_task = ContextEncoder.aggregate(c_t, mask, (1, 2))
         method_loss, logs = self.method.loss(ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng, self.gen))
+        # The method's losses and the RL losses train disjoint parameters, so backpropagating the method's
+        # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
+        # before the RL graph is built (lower peak memory).
+        self.opt.zero_grad(set_to_none=True)
+        method_loss.backward()
 
         B, n = rl["obs"].shape[:2]
         c_rl = c_task.detach()[:, None, :].expand(B, n, c_task.shape[-1])  # the RL losses never train e
@@ -136,8 +142,7 @@ class Trainer:
             logs["divergence"] = div.item()
 
         rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen, pi_out)
-        self.opt.zero_grad(set_to_none=True)
-        (method_loss + rl_loss).backward()
+        rl_loss.backward()
         self.opt.step()
         if cfg.brac:  # alpha rises when the divergence exceeds its target
             loss_alpha = self.ac.alpha * (cfg.target_divergence - div)

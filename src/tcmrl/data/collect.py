@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from tcmrl.data import storage
 from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
 from tcmrl.envs import get_family
-from tcmrl.envs.mujoco_tasks import RAND_FIELDS
+from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
 from tcmrl.rollout import run_episodes, vector_step
 

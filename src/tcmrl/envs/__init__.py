@@ -11,14 +11,11 @@ All per-family facts live in ``FAMILIES`` below: the one place to read or change
 
 from __future__ import annotations
 
-from functools import partial
-
 import gymnasium as gym
 import numpy as np
 
-from tcmrl.envs import mujoco_tasks as mj
 from tcmrl.envs import point
-from tcmrl.envs.base import Family, FamilySpec, TaskParams, check_action, validate_params
+from tcmrl.envs.base import HOPPER_XML, WALKER_XML, Family, FamilySpec, TaskParams, check_action, validate_params
 from tcmrl.errors import UnknownFamilyError
 
 
@@ -46,9 +43,23 @@ def _point_vector(variant, horizon):
     return lambda params: point.PointRobotVectorEnv(params, variant, horizon)
 
 
+# MuJoCo is imported on first use only: point-robot work never loads it (~19 MB resident).
+def _rand_params(xml):
+    def sample(rng, n):
+        from tcmrl.envs import mujoco_tasks as mj
+
+        return mj.sample_rand_params(xml, rng, n)
+
+    return sample
+
+
 def _mass_scalar(xml):
-    total = mj.model_defaults(xml)["body_mass"].sum()
-    return lambda p: float(np.log(p["body_mass"].sum() / total))
+    def scalar(p):
+        from tcmrl.envs import mujoco_tasks as mj
+
+        return float(np.log(p["body_mass"].sum() / mj.model_defaults(xml)["body_mass"].sum()))
+
+    return scalar
 
 
 FAMILIES: dict[str, FamilySpec] = {s.name: s for s in [
@@ -65,12 +76,10 @@ FAMILIES: dict[str, FamilySpec] = {s.name: s for s in [
     FamilySpec("cheetah-vel", "tcmrl/CheetahVel-v0", 20, 6, 200, 100, 80, _velocities,
                _scalar("velocity"), description="target velocity v* ~ U(0, 3)"),
     FamilySpec("hopper-rand-params", "tcmrl/HopperRandParams-v0", 11, 3, 200, 40, 30,
-               partial(mj.sample_rand_params, mj.HopperRandParamsEnv.xml),
-               _mass_scalar(mj.HopperRandParamsEnv.xml),
+               _rand_params(HOPPER_XML), _mass_scalar(HOPPER_XML),
                description="mass/inertia/friction x1.5^U(-3,3), damping x1.3^U(-3,3)"),
     FamilySpec("walker-rand-params", "tcmrl/WalkerRandParams-v0", 17, 6, 200, 40, 30,
-               partial(mj.sample_rand_params, mj.WalkerRandParamsEnv.xml),
-               _mass_scalar(mj.WalkerRandParamsEnv.xml),
+               _rand_params(WALKER_XML), _mass_scalar(WALKER_XML),
                description="mass/inertia/friction x1.5^U(-3,3), damping x1.3^U(-3,3)"),
     FamilySpec("ant-goal", "tcmrl/AntGoal-v0", 29, 8, 200, 40, 30, _circle_goals,
                lambda p: float(np.arctan2(p["goal"][1], p["goal"][0]) % (2 * np.pi)),

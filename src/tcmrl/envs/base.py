@@ -17,6 +17,10 @@ from tcmrl.errors import ActionError, TaskError
 
 TaskParams = dict[str, np.ndarray]
 
+# MuJoCo facts that the family table needs without importing MuJoCo (tcmrl.envs.mujoco_tasks does).
+RAND_FIELDS = ("body_mass", "body_inertia", "dof_damping", "geom_friction")  # randomised in rand-params tasks
+HOPPER_XML, WALKER_XML = "hopper.xml", "walker2d_v5.xml"
+
 
 def check_action(action, act_dim: int) -> np.ndarray:
     """Validate a learner action (shape ``(act_dim,)`` or ``(n, act_dim)``) and clip it to [-1, 1]."""

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from tcmrl.envs.base import check_action, validate_params
+from tcmrl.envs.base import HOPPER_XML, RAND_FIELDS, WALKER_XML, check_action, validate_params
 
 ASSETS = os.path.join(os.path.dirname(gym.__file__), "envs", "mujoco", "assets")
 
@@ -32,7 +32,6 @@ def _mujoco_warning(msg: str) -> None:
 if mujoco.get_mju_user_warning() is None:  # never replace a handler the user installed
     mujoco.set_mju_user_warning(_mujoco_warning)
 
-RAND_FIELDS = ("body_mass", "body_inertia", "dof_damping", "geom_friction")
 LOG_SCALE_LIMIT = 3.0  # PEARL's rand-params recipe: multipliers base**U(-3, 3)
 RAND_BASES = {"body_mass": 1.5, "body_inertia": 1.5, "dof_damping": 1.3, "geom_friction": 1.5}
 
@@ -149,7 +148,7 @@ class RandParamsEnv(TaskMujocoEnv):
 
 
 class HopperRandParamsEnv(RandParamsEnv):
-    xml, frame_skip, obs_dim = "hopper.xml", 8, 11  # 8 x 0.002 s = 0.016 s per step (reference)
+    xml, frame_skip, obs_dim = HOPPER_XML, 8, 11  # 8 x 0.002 s = 0.016 s per step (reference)
     reset_noise = ("uniform", 5e-3, 5e-3)
 
     def _terminated(self):
@@ -160,7 +159,7 @@ class HopperRandParamsEnv(RandParamsEnv):
 
 
 class WalkerRandParamsEnv(RandParamsEnv):
-    xml, frame_skip, obs_dim = "walker2d_v5.xml", 10, 17  # 10 x 0.002 s = 0.02 s per step
+    xml, frame_skip, obs_dim = WALKER_XML, 10, 17  # 10 x 0.002 s = 0.02 s per step
     reset_noise = ("uniform", 5e-3, 5e-3)
 
     def _terminated(self):
