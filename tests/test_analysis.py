@@ -140,3 +140,11 @@ def test_sweep_resumes_an_interrupted_trial_with_its_saved_config(tiny_sweep, tm
     assert run_trial(t) == run
     res = json.load(open(os.path.join(run, "eval", "results.json")))
     assert res["step"] == 8 and json.load(open(os.path.join(run, "config.json")))["lr"] == 5e-4
+
+
+def test_report_names_config_differences_within_a_cell():
+    from tcmrl.analysis.report import config_differences
+
+    runs = [{"cfg": {"seed": 0, "lr": 3e-4}}, {"cfg": {"seed": 1, "lr": 1e-3, "K": 16}}]
+    assert config_differences(runs) == ["lr"]  # K = 16 is the default, the missing field counts as it
+    assert config_differences(runs[:1]) == []

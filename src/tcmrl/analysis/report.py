@@ -75,6 +75,29 @@ def load_runs(paths: list[str]) -> list[dict]:
     return runs
 
 
+def config_differences(runs: list[dict]) -> list[str]:
+    """Config fields (other than seed) whose values differ between runs pooled into one cell.
+
+    A field missing from an older run's config.json counts as the default of this tcmrl version.
+    """
+    import dataclasses
+
+    base = dataclasses.asdict(TrainConfig())
+    cfgs = [{**base, **r["cfg"]} for r in runs]
+    keys = sorted(set().union(*cfgs) - {"seed"})
+    return [k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
+
+
+def _difference_notes(groups: dict) -> list[str]:
+    notes = []
+    for key, rs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+        diff = config_differences(rs)
+        if diff:
+            notes.append(f"- Note: the runs pooled in {' / '.join(map(str, key))} differ in config field(s) "
+                         f"{', '.join(diff)} (see each run's config.json).")
+    return [""] + notes if notes else []
+
+
 def _write_csv(path: str, header: list[str], rows: list[list]) -> None:
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w", newline="") as fh:
@@ -196,6 +219,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                   f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} | {off} |")
         rows.append([family, method, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
                      p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
+    md += _difference_notes(main)
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
 
@@ -219,6 +243,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
             id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
             md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {fmt(*id_)} |")
             rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
+        md += _difference_notes(groups)
         _write_csv(os.path.join(out_dir, fname), ["family", key, "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                   "id_ci95"], rows)
 
