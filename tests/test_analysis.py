@@ -148,3 +148,32 @@ def test_report_names_config_differences_within_a_cell():
     runs = [{"cfg": {"seed": 0, "lr": 3e-4}}, {"cfg": {"seed": 1, "lr": 1e-3, "K": 16}}]
     assert config_differences(runs) == ["lr"]  # K = 16 is the default, the missing field counts as it
     assert config_differences(runs[:1]) == []
+
+
+def test_paper_table3_full_column_is_table2_tcmrl():
+    from tcmrl.config import VARIANTS
+    from tcmrl.paper import table2_returns, table3_ablations
+
+    t3 = table3_ablations()
+    assert len(t3) == 8 * 2 * 9 and {v for _, _, v in t3} == set(VARIANTS)
+    t2 = {(r["family"], r["split"]): (r["mean"], r["ci95"]) for r in table2_returns() if r["method"] == "TCMRL"}
+    mismatched = {k: (t3[(*k, "full")], v) for k, v in t2.items() if t3[(*k, "full")] != v}
+    assert len(t2) == 16 and not mismatched, mismatched
+
+
+def test_report_table3_beside_the_paper(tiny_sweep, tmp_path):
+    import shutil
+
+    from tcmrl.analysis.report import report
+
+    _, runs = tiny_sweep
+    tcmrl_runs = [r for r in runs if "/tcmrl-" in r]
+    ablated = str(tmp_path / "no-cm")
+    shutil.copytree(tcmrl_runs[0], ablated)
+    cfg_path = os.path.join(ablated, "config.json")
+    cfg = json.load(open(cfg_path))
+    cfg["w_cm"] = 0.0
+    json.dump(cfg, open(cfg_path, "w"))
+    text = open(report([*tcmrl_runs, ablated], str(tmp_path / "rep"), tsne=False)).read()
+    assert "## Table 3" in text and "| OOD (paper) |" in text
+    assert "| point-robot | no-cm | 1 |" in text and "-4.85 ± 0.12" in text  # the paper's w/o L_Cm cell

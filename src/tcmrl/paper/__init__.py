@@ -25,5 +25,11 @@ def table2_returns() -> list[dict]:
     return [{**r, "mean": float(r["mean"]), "ci95": float(r["ci95"])} for r in _rows("table2-returns.csv")]
 
 
+def table3_ablations() -> dict[tuple[str, str, str], tuple[float, float]]:
+    """(family, split, variant) -> (mean, ci95); variants named as ``tcmrl.config.VARIANTS``."""
+    return {(r["family"], r["split"], r["variant"]): (float(r["mean"]), float(r["ci95"]))
+            for r in _rows("table3-ablations.csv")}
+
+
 def table1_context_metrics() -> list[dict]:
     return _rows("table1-context-metrics.csv")
