@@ -177,3 +177,17 @@ def test_report_table3_beside_the_paper(tiny_sweep, tmp_path):
     text = open(report([*tcmrl_runs, ablated], str(tmp_path / "rep"), tsne=False)).read()
     assert "## Table 3" in text and "| OOD (paper) |" in text
     assert "| point-robot | no-cm | 1 |" in text and "-4.85 ± 0.12" in text  # the paper's w/o L_Cm cell
+
+
+def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():
+    from tcmrl.config import FAMILY_DEFAULTS
+    from tcmrl.paper import table2_returns, table4_subtrajectory_length
+
+    t4 = table4_subtrajectory_length()
+    assert len(t4) == 8 * 2 * 7
+    t2 = {(r["family"], r["split"]): (r["mean"], r["ci95"]) for r in table2_returns() if r["method"] == "TCMRL"}
+    # Table 2 is TCMRL at each family's own K; ant-goal's Table 2 value is Table 4's K = 16 column,
+    # while SPEC sets K = 32 there (docs/methods.md)
+    for (family, split), v in t2.items():
+        k = 16 if family == "ant-goal" else FAMILY_DEFAULTS[family]["K"]
+        assert t4[(family, split, k)] == v, (family, split)

@@ -19,7 +19,7 @@ import numpy as np
 from tcmrl.analysis.contexts import context_metrics, plot_tsne
 from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
 from tcmrl.errors import ConfigError
-from tcmrl.paper import table2_returns, table3_ablations, table9_dataset_returns
+from tcmrl.paper import table2_returns, table3_ablations, table4_subtrajectory_length, table9_dataset_returns
 
 PAPER_METHOD = {"tcmrl": "TCMRL", "focal": "FOCAL"}
 
@@ -37,6 +37,11 @@ def mean_ci(values, seed: int = 0) -> tuple[float, float | None]:
                   random_state=np.random.default_rng(seed))
     lo, hi = r.confidence_interval
     return float(v.mean()), float((hi - lo) / 2)
+
+
+def pf(paper_cell: tuple[float, float] | None) -> str:
+    """A paper value (mean, ci95), or n/a where the paper has none."""
+    return f"{paper_cell[0]:.2f} ± {paper_cell[1]:.2f}" if paper_cell else "n/a"
 
 
 def fmt(mean: float, ci: float | None) -> str:
@@ -210,7 +215,6 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
         p_ood = paper.get((family, "ood", PAPER_METHOD.get(method, method)))
         p_id = paper.get((family, "id", PAPER_METHOD.get(method, method)))
-        pf = lambda p: f"{p[0]:.2f} ± {p[1]:.2f}" if p else "n/a"  # noqa: E731
         steps = sorted({r["res"]["step"] for r in rs})
         off = "n/a"
         if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
@@ -236,19 +240,15 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                 groups[(r["cfg"]["family"], r["K"])].append(r)
         if len(groups) <= len({f for f, _ in groups}):
             continue  # nothing to compare
-        paper3 = table3_ablations() if key == "variant" else {}
-        head = "| OOD | OOD (paper) | ID | ID (paper) |" if paper3 else "| OOD | ID |"
-        md += ["", f"## {title}", "", f"| family | {key} | seeds {head}", "|---" * (head.count("|") + 2) + "|"]
+        paper = table3_ablations() if key == "variant" else table4_subtrajectory_length()
+        md += ["", f"## {title}", "", f"| family | {key} | seeds | OOD | OOD (paper) | ID | ID (paper) |",
+               "|---|---|---|---|---|---|---|"]
         rows = []
         for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
             ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
             id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
-            if paper3:
-                p_ood, p_id = (paper3.get((family, t, v)) for t in ("ood", "id"))
-                pf = lambda p: f"{p[0]:.2f} ± {p[1]:.2f}" if p else "n/a"  # noqa: E731
-                md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
-            else:
-                md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {fmt(*id_)} |")
+            p_ood, p_id = (paper.get((family, t, v)) for t in ("ood", "id"))
+            md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
             rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
         md += _difference_notes(groups)
         _write_csv(os.path.join(out_dir, fname), ["family", key, "seeds", "ood_mean", "ood_ci95", "id_mean",

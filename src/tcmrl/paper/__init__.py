@@ -31,5 +31,11 @@ def table3_ablations() -> dict[tuple[str, str, str], tuple[float, float]]:
             for r in _rows("table3-ablations.csv")}
 
 
+def table4_subtrajectory_length() -> dict[tuple[str, str, int], tuple[float, float]]:
+    """(family, split, K) -> (mean, ci95)."""
+    return {(r["family"], r["split"], int(r["K"])): (float(r["mean"]), float(r["ci95"]))
+            for r in _rows("table4-subtrajectory-length.csv")}
+
+
 def table1_context_metrics() -> list[dict]:
     return _rows("table1-context-metrics.csv")
