@@ -13,14 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 
 import torch
 
-from tcmrl.bench import bench_data, sgemm_peak
-from tcmrl.config import make_train_config
-from tcmrl.train import Trainer
+from tcmrl.bench import alternating_step_times, sgemm_peak
 
 
 def _best(fn, reps: int = 20, trials: int = 5) -> float:
@@ -50,21 +47,7 @@ TERMS = {"focal": ("focal", {}), "tcmrl": ("tcmrl", {}), "tcmrl without L_Cm": (
 
 
 def term_costs(family: str, steps: int, rounds: int = 3) -> dict:
-    data = bench_data(family, None)
-    best: dict[str, float] = {}
-    with tempfile.TemporaryDirectory() as d:
-        trs = {k: Trainer(make_train_config(family, m, data=data, eval_every=0, **o), f"{d}/{i}")
-               for i, (k, (m, o)) in enumerate(TERMS.items())}
-        for tr in trs.values():
-            for _ in range(3):
-                tr.train_step()
-        for _ in range(rounds):
-            for k, tr in trs.items():
-                t = time.perf_counter()
-                for _ in range(steps):
-                    tr.train_step()
-                best[k] = min(best.get(k, float("inf")), (time.perf_counter() - t) / steps)
-    return best
+    return alternating_step_times(family, TERMS, steps, rounds)
 
 
 def main() -> None:

@@ -119,30 +119,37 @@ def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: d
     return res
 
 
-def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None) -> dict:
-    """TCMRL's step time over FOCAL's at the same config: both trainers in one process, timed in
-    alternating blocks of ``steps`` steps so that drift of the machine's speed hits both alike; the
-    ratio of the fastest block of each."""
+def alternating_step_times(family: str, trainers: dict[str, tuple[str, dict]], steps: int, rounds: int,
+                           data: str | None = None) -> dict[str, float]:
+    """Seconds per step of each named (method, config overrides), all trainers in one process and timed
+    in alternating blocks of ``steps`` steps, so that drift of the machine's speed hits all alike; the
+    fastest block of each."""
     import tempfile
 
     from tcmrl.config import make_train_config
     from tcmrl.train import Trainer
 
-    torch.set_num_threads(threads)
     path = bench_data(family, data)
-    best = {}
+    best: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as d:
-        trs = {m: Trainer(make_train_config(family, m, data=path, eval_every=0), os.path.join(d, m))
-               for m in ("tcmrl", "focal")}
+        trs = {name: Trainer(make_train_config(family, m, data=path, eval_every=0, **over), os.path.join(d, str(i)))
+               for i, (name, (m, over)) in enumerate(trainers.items())}
         for tr in trs.values():
             for _ in range(3):
                 tr.train_step()
         for _ in range(rounds):
-            for m, tr in trs.items():
+            for name, tr in trs.items():
                 t = time.perf_counter()
                 for _ in range(steps):
                     tr.train_step()
-                best[m] = min(best.get(m, float("inf")), (time.perf_counter() - t) / steps)
+                best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t) / steps)
+    return best
+
+
+def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None) -> dict:
+    """TCMRL's step time over FOCAL's at the same config (``alternating_step_times``)."""
+    torch.set_num_threads(threads)
+    best = alternating_step_times(family, {"tcmrl": ("tcmrl", {}), "focal": ("focal", {})}, steps, rounds, data)
     return {"family": family, "threads": threads, "step_s": best, "overhead": best["tcmrl"] / best["focal"] - 1}
 
 
