@@ -116,40 +116,39 @@ def _landscape_table(main: dict, out_dir: str) -> list[str]:
     """Table 7 / Figure 11 from the runs that have ``tcmrl landscape`` results (mean over those seeds)."""
     import shutil
 
-    md, rows = [], []
+    table, figs, rows, first = [], [], [], None
     for (family, method), rs in sorted(main.items()):
-        found = [(r, os.path.join(r["path"], "landscape")) for r in rs]
-        found = [(r, d) for r, d in found if os.path.exists(os.path.join(d, "landscape.json"))]
-        if not found:
+        dirs = [os.path.join(r["path"], "landscape") for r in rs]
+        dirs = [d for d in dirs if os.path.exists(os.path.join(d, "landscape.json"))]
+        if not dirs:
             continue
         ls = []
-        for _, d in found:
+        for d in dirs:
             with open(os.path.join(d, "landscape.json")) as fh:
                 ls.append(json.load(fh))
+        first = first or ls[0]
         radii = sorted(ls[0]["ring_mean_dL"])
         keys = ("loss_center", "sharpness", "hessian_condition_number", "low_loss_area_fraction")
         a = {k: float(np.mean([x[k] for x in ls])) for k in keys}
         rv = {k: [x["ring_mean_dL"][k] for x in ls if x["ring_mean_dL"][k] is not None] for k in radii}
         ring = " / ".join(f"{np.mean(rv[k]):.3f}" if rv[k] else "n/a" for k in radii)  # None: grid too coarse
-        md.append(f"| {family} | {method} | {len(ls)} | {a['loss_center']:.4g} | {a['sharpness']:.4f} | {ring} | "
-                  f"{a['hessian_condition_number']:.3f} | {a['low_loss_area_fraction']:.3f} |")
+        table.append(f"| {family} | {method} | {len(ls)} | {a['loss_center']:.4g} | {a['sharpness']:.4f} | {ring} | "
+                     f"{a['hessian_condition_number']:.3f} | {a['low_loss_area_fraction']:.3f} |")
         rows.append([family, method, len(ls)] + [a[k] for k in keys])
-        png = os.path.join(found[0][1], "landscape.png")
+        png = os.path.join(dirs[0], "landscape.png")
         if os.path.exists(png):
             name = f"landscape-{family}-{method}.png"
             shutil.copyfile(png, os.path.join(out_dir, name))
-            md.append(f"![landscape {method}]({name})")
+            figs.append(f"![landscape {method}]({name})")
     if not rows:
         return []
     _write_csv(os.path.join(out_dir, "table7.csv"), ["family", "method", "runs", "loss_center", "sharpness",
                                                      "hessian_condition_number", "low_loss_area_fraction"], rows)
-    eps, grid = ls[0]["eps"], ls[0]["grid"]
-    table = [r for r in md if r.startswith("|")]
-    figs = [r for r in md if r.startswith("!")]
+    grid, radii = first["grid"], sorted(first["ring_mean_dL"])
     return (["", f"## Table 7 / Figure 11: loss landscape of the encoder loss (`tcmrl landscape RUN`, grid "
              f"{grid}×{grid})", "", "Each method's own encoder loss (TCMRL: the full objective; FOCAL: L_Dm), so "
              "absolute values are not comparable across methods; sharpness within ε = "
-             f"{eps} is relative to 1 + |L0|.", "",
+             f"{first['eps']} is relative to 1 + |L0|.", "",
              f"| family | method | runs | L0 | sharpness | ring-mean ΔL r = {' / '.join(radii)} | in-plane Hessian "
              "cond. | low-loss area |", "|---|---|---|---|---|---|---|---|"] + table + [""] + figs)
 
@@ -240,14 +239,14 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                 groups[(r["cfg"]["family"], r["K"])].append(r)
         if len(groups) <= len({f for f, _ in groups}):
             continue  # nothing to compare
-        paper = table3_ablations() if key == "variant" else table4_subtrajectory_length()
+        paper_cells = table3_ablations() if key == "variant" else table4_subtrajectory_length()
         md += ["", f"## {title}", "", f"| family | {key} | seeds | OOD | OOD (paper) | ID | ID (paper) |",
                "|---|---|---|---|---|---|---|"]
         rows = []
         for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
             ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
             id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
-            p_ood, p_id = (paper.get((family, t, v)) for t in ("ood", "id"))
+            p_ood, p_id = (paper_cells.get((family, t, v)) for t in ("ood", "id"))
             md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
             rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
         md += _difference_notes(groups)

@@ -25,16 +25,19 @@ def table2_returns() -> list[dict]:
     return [{**r, "mean": float(r["mean"]), "ci95": float(r["ci95"])} for r in _rows("table2-returns.csv")]
 
 
+def _cells(name: str, column: str, cast=str) -> dict[tuple, tuple[float, float]]:
+    """(family, split, cast(column)) -> (mean, ci95) from one of the per-variant tables."""
+    return {(r["family"], r["split"], cast(r[column])): (float(r["mean"]), float(r["ci95"])) for r in _rows(name)}
+
+
 def table3_ablations() -> dict[tuple[str, str, str], tuple[float, float]]:
     """(family, split, variant) -> (mean, ci95); variants named as ``tcmrl.config.VARIANTS``."""
-    return {(r["family"], r["split"], r["variant"]): (float(r["mean"]), float(r["ci95"]))
-            for r in _rows("table3-ablations.csv")}
+    return _cells("table3-ablations.csv", "variant")
 
 
 def table4_subtrajectory_length() -> dict[tuple[str, str, int], tuple[float, float]]:
     """(family, split, K) -> (mean, ci95)."""
-    return {(r["family"], r["split"], int(r["K"])): (float(r["mean"]), float(r["ci95"]))
-            for r in _rows("table4-subtrajectory-length.csv")}
+    return _cells("table4-subtrajectory-length.csv", "K", int)
 
 
 def table1_context_metrics() -> list[dict]:
