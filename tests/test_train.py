@@ -11,6 +11,7 @@ from tcmrl.config import make_train_config
 from tcmrl.data import collect
 from tcmrl.errors import ConfigError
 from tcmrl.methods import METHODS
+from tcmrl.nets import bf16_matmul_supported, matmul_precision
 from tcmrl.train import Trainer
 
 
@@ -75,15 +76,20 @@ def test_ablation_switches_remove_losses(data_file, tmp_path):
     assert set(VARIANTS) >= {"no-for", "no-back", "no-inv", "only-for", "only-back"}
 
 
-def test_resume_gives_identical_results(data_file, tmp_path):
-    full = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "full"))
+needs_bf16 = pytest.mark.skipif(not bf16_matmul_supported(), reason="no bf16 matmul units on this CPU")
+
+
+@pytest.mark.parametrize("precision", ["ieee", pytest.param("bf16", marks=needs_bf16)])
+def test_resume_gives_identical_results(data_file, tmp_path, precision):
+    cfg = lambda steps: _cfg(data_file, steps=steps, checkpoint_every=20, matmul_precision=precision)  # noqa: E731
+    full = Trainer(cfg(40), str(tmp_path / "full"))
     full.fit(progress=False)
-    part = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part"))
+    part = Trainer(cfg(40), str(tmp_path / "part"))
     part.fit(stop_at=27, progress=False)  # an interrupted run stops wherever it is (here at step 27)
     # A kill between checkpoints leaves only the step-20 checkpoint: build exactly that state, then resume.
-    part2 = Trainer(_cfg(data_file, steps=20, checkpoint_every=20), str(tmp_path / "part2"))
+    part2 = Trainer(cfg(20), str(tmp_path / "part2"))
     part2.fit(progress=False)
-    resumed = Trainer(_cfg(data_file, steps=40, checkpoint_every=20), str(tmp_path / "part2"), resume=True)
+    resumed = Trainer(cfg(40), str(tmp_path / "part2"), resume=True)
     assert resumed.step == 20
     resumed.fit(progress=False)
     for a, b in [(full.encoder, resumed.encoder), (full.ac, resumed.ac), (full.method, resumed.method)]:
@@ -94,6 +100,23 @@ def test_resume_gives_identical_results(data_file, tmp_path):
     assert [r["step"] for r in fa] == [r["step"] for r in fb]
     assert [r["loss_q"] for r in fa] == [r["loss_q"] for r in fb]
     assert part.step == 27
+
+
+@needs_bf16
+def test_bf16_matmul_precision_is_applied_and_scoped(data_file, tmp_path):
+    a, b = torch.randn(512, 256), torch.randn(256, 256)
+    exact = a @ b
+    with matmul_precision("bf16"):
+        fast = a @ b
+    rel = ((fast - exact).norm() / exact.norm()).item()
+    assert 1e-5 < rel < 1e-2  # rounded to bf16 inputs (8-bit mantissa), accumulated in float32
+    assert torch.equal(a @ b, exact)  # restored on exit
+    logs = {p: Trainer(_cfg(data_file, matmul_precision=p), str(tmp_path / p)).train_step() for p in ("ieee", "bf16")}
+    assert torch.equal(a @ b, exact)  # train_step restores it too
+    assert logs["ieee"]["loss_q"] != logs["bf16"]["loss_q"]
+    assert logs["bf16"]["loss_q"] == pytest.approx(logs["ieee"]["loss_q"], rel=0.05)
+    with pytest.raises(ConfigError, match="matmul_precision"):
+        _cfg(data_file, matmul_precision="fp16")
 
 
 def test_run_dir_protection_and_bad_config(data_file, tmp_path):

@@ -4,7 +4,8 @@ bench train: for each requested config, in a fresh subprocess (so peak memory is
 gradient steps and report steps/s, peak RSS, the FLOPs of one step (counted by
 ``torch.utils.flop_counter`` from the matmul shapes, forward and backward) and the achieved FLOP/s,
 next to a torch sgemm peak (2048³ float32) measured in the same subprocess right before and after
-the timed steps, with the same thread count.
+the timed steps, with the same thread count. Configs ending in ``-bf16`` run their float32 matmuls
+on the CPU's bf16 units (``matmul_precision``); for them the gemm peak at that precision is printed too.
 
 bench overhead: TCMRL's step time over FOCAL's, both in one process, in alternating blocks.
 
@@ -90,8 +91,14 @@ def _worker(spec: dict) -> dict:
         with FlopCounterMode(display=False) as fc:
             tr.train_step()
         flops = fc.get_total_flops()
-    return {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss,
-            "sgemm_peak_flops": peak}
+    out = {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss,
+           "sgemm_peak_flops": peak}
+    if cfg.matmul_precision != "ieee":  # the peak of the matmuls as this config runs them, too
+        from tcmrl.nets import matmul_precision
+
+        with matmul_precision(cfg.matmul_precision):
+            out["gemm_peak_flops_at_precision"] = sgemm_peak(spec["threads"])
+    return out
 
 
 BENCH_CONFIGS = {
@@ -101,6 +108,11 @@ BENCH_CONFIGS = {
     "point-peer-equivalent": ("point-robot", "tcmrl", "peer-equivalent", {}),
     "cheetah-paper": ("cheetah-vel", "tcmrl", "", {}),
     "cheetah-paper-focal": ("cheetah-vel", "focal", "", {}),
+    # the same with float32 matmuls on the CPU's bf16 units (TrainConfig.matmul_precision, opt-in)
+    "point-paper-bf16": ("point-robot", "tcmrl", "", {"matmul_precision": "bf16"}),
+    "point-peer-equivalent-bf16": ("point-robot", "tcmrl", "peer-equivalent", {"matmul_precision": "bf16"}),
+    "cheetah-paper-bf16": ("cheetah-vel", "tcmrl", "", {"matmul_precision": "bf16"}),
+    "cheetah-paper-focal-bf16": ("cheetah-vel", "focal", "", {"matmul_precision": "bf16"}),
 }
 
 
@@ -190,10 +202,14 @@ def format_train(res: dict) -> str:
     lines = [f"torch sgemm peak ({res['threads']} threads, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s; "
              f"one {m}x{k} @ {k}x{n} layer matmul alone: {res['layer_sgemm_flops'] / 1e9:.1f} GFLOP/s"]
     for name, r in res["configs"].items():
+        at_prec = ""
+        if "gemm_peak_flops_at_precision" in r:
+            p = r["gemm_peak_flops_at_precision"]
+            at_prec = f"; {100 * r['achieved_flops'] / p:.0f}% of the bf16-input gemm peak {p / 1e9:.0f}"
         lines.append(f"{name:24s} {r['steps_per_s']:6.2f} steps/s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
                      f"{r['flops_per_step'] / 1e9:7.2f} GFLOP/step  {r['achieved_flops'] / 1e9:6.1f} GFLOP/s "
                      f"({100 * r['fraction_of_sgemm_peak']:.0f}% of the sgemm peak {r['sgemm_peak_flops'] / 1e9:.0f} "
-                     "measured around it)")
+                     f"measured around it{at_prec})")
     return "\n".join(lines)
 
 

@@ -72,6 +72,7 @@ class TrainConfig:
     log_every: int = 100
     checkpoint_every: int = 2_000
     torch_threads: int = 0  # 0 = torch default
+    matmul_precision: str = "ieee"  # "bf16": float32 matmuls on the CPU's bf16 units (opt-in, see nets.py)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
@@ -139,6 +140,8 @@ def make_train_config(family: str, method: str = "tcmrl", preset: str = "", vari
 def check(cfg: TrainConfig) -> None:
     if cfg.K < 2:
         raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
+    if cfg.matmul_precision not in ("ieee", "bf16"):
+        raise ConfigError(f"config field 'matmul_precision' must be 'ieee' or 'bf16', got '{cfg.matmul_precision}'")
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")

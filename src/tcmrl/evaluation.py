@@ -120,6 +120,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
 
     from tcmrl.config import load_config
     from tcmrl.data import TaskData
+    from tcmrl.nets import matmul_precision
     from tcmrl.train import Trainer
 
     cfg = load_config(os.path.join(run_dir, "config.json"))
@@ -132,24 +133,26 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
     arrays: dict[str, np.ndarray] = {}
     all_data = TaskData.from_dataset(tr.dataset, "all")
-    for split in splits:
-        ids = fam.test_tasks if split == "test" else fam.train_tasks
-        tag = "ood" if split == "test" else "id"
-        t0 = time.perf_counter()
-        res = meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
-        dt = time.perf_counter() - t0
-        rnd = random_policy_return(fam, ids, seed=seed)
-        results[tag] = {"return": float(res["final_return"].mean()), "per_task_return": res["final_return"].tolist(),
-                        "task_ids": [int(i) for i in ids], "adaptation_curve": res["episode_returns"].mean(0).tolist(),
-                        "random_policy_return": float(rnd.mean()), "test_time_s": dt}
-        arrays[f"{tag}_task_ids"] = res["task_ids"]
-        arrays[f"{tag}_episode_contexts"] = res["episode_contexts"]
-        arrays[f"{tag}_episode_returns"] = res["episode_returns"]
-        if offline:
-            off = offline_context_test(tr.encoder, tr.ac, fam, np.asarray(ids), all_data, seed=seed)
-            results[tag]["offline_context_return"] = float(off["final_return"].mean())
-    ids, ctx = offline_trajectory_contexts(tr.encoder, all_data, n_offline_contexts, seed=seed)
-    arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
+    with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
+        for split in splits:
+            ids = fam.test_tasks if split == "test" else fam.train_tasks
+            tag = "ood" if split == "test" else "id"
+            t0 = time.perf_counter()
+            res = meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
+            dt = time.perf_counter() - t0
+            rnd = random_policy_return(fam, ids, seed=seed)
+            results[tag] = {"return": float(res["final_return"].mean()),
+                            "per_task_return": res["final_return"].tolist(), "task_ids": [int(i) for i in ids],
+                            "adaptation_curve": res["episode_returns"].mean(0).tolist(),
+                            "random_policy_return": float(rnd.mean()), "test_time_s": dt}
+            arrays[f"{tag}_task_ids"] = res["task_ids"]
+            arrays[f"{tag}_episode_contexts"] = res["episode_contexts"]
+            arrays[f"{tag}_episode_returns"] = res["episode_returns"]
+            if offline:
+                off = offline_context_test(tr.encoder, tr.ac, fam, np.asarray(ids), all_data, seed=seed)
+                results[tag]["offline_context_return"] = float(off["final_return"].mean())
+        ids, ctx = offline_trajectory_contexts(tr.encoder, all_data, n_offline_contexts, seed=seed)
+        arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
     arrays["offline_is_test"] = np.isin(ids, fam.test_tasks)
     if fam.spec.task_scalar is not None:  # 1-D task summary (goal angle, velocity, ...) for colouring plots
         arrays["offline_task_scalar"] = np.array([fam.spec.task_scalar(fam.task_params(int(i))) for i in ids])

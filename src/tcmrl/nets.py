@@ -6,12 +6,34 @@ task, or the twin critics) run as a single batched matrix multiply (``torch.badd
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
 from torch import nn
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+# TrainConfig.matmul_precision: "ieee" = float32 matmuls in full float32 (the default, exact);
+# "bf16" = float32 tensors, but oneDNN rounds matmul inputs to bfloat16 and accumulates in float32 on
+# the CPU's bf16 units (AMX / AVX512-BF16): the CPU's analogue of TF32 on GPUs, ~4x the sgemm rate here.
+MATMUL_PRECISIONS = ("ieee", "bf16")
+
+
+def bf16_matmul_supported() -> bool:
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+@contextlib.contextmanager
+def matmul_precision(precision: str):
+    """Run the block with float32 matmuls at ``precision`` (see MATMUL_PRECISIONS); restores the old one."""
+    knob = torch.backends.mkldnn.matmul
+    old = knob.fp32_precision
+    knob.fp32_precision = precision
+    try:
+        yield
+    finally:
+        knob.fp32_precision = old
 
 
 class MLP(nn.Sequential):

@@ -33,7 +33,7 @@ from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
 from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
-from tcmrl.nets import ContextEncoder
+from tcmrl.nets import ContextEncoder, bf16_matmul_supported, matmul_precision
 from tcmrl.optim import Adam
 from tcmrl.rl import ActorCritic
 
@@ -52,6 +52,9 @@ class Trainer:
         self.cfg, self.run_dir = cfg, run_dir
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
+        if cfg.matmul_precision == "bf16" and not bf16_matmul_supported():
+            raise ConfigError("config field 'matmul_precision' = 'bf16' needs a CPU with bf16 matmul units "
+                              "(AMX or AVX512-BF16); this one has none")
         self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)
         ds = self.dataset
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
@@ -111,6 +114,10 @@ class Trainer:
         return rl, ctx
 
     def train_step(self) -> dict[str, float]:
+        with matmul_precision(self.cfg.matmul_precision):
+            return self._train_step()
+
+    def _train_step(self) -> dict[str, float]:
         cfg = self.cfg
         rl, ctx = self.sample()
         mask = ctx.pop("mask")
@@ -188,8 +195,9 @@ class Trainer:
     # -- the loop ---------------------------------------------------------------------------------
     def evaluate(self, split: str = "test", seed: int = 0) -> dict:
         ids = self.family.test_tasks if split == "test" else self.family.train_tasks
-        return evaluation.meta_test(self.encoder, self.ac, self.family, ids, self.cfg.adapt_episodes,
-                                    self.cfg.explore_steps, seed=seed)
+        with matmul_precision(self.cfg.matmul_precision):
+            return evaluation.meta_test(self.encoder, self.ac, self.family, ids, self.cfg.adapt_episodes,
+                                        self.cfg.explore_steps, seed=seed)
 
     def fit(self, stop_at: int | None = None, progress: bool = True) -> dict:
         """Train until ``cfg.steps`` (or ``stop_at``, to simulate an interruption in tests)."""
