@@ -158,17 +158,20 @@ def alternating_step_times(family: str, trainers: dict[str, tuple[str, dict]], s
     return best
 
 
-def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None) -> dict:
+def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None,
+                   precision: str = "ieee") -> dict:
     """TCMRL's step time over FOCAL's at the same config (``alternating_step_times``)."""
     torch.set_num_threads(threads)
-    best = alternating_step_times(family, {"tcmrl": ("tcmrl", {}), "focal": ("focal", {})}, steps, rounds, data)
-    return {"family": family, "threads": threads, "step_s": best, "overhead": best["tcmrl"] / best["focal"] - 1}
+    over = {"matmul_precision": precision}
+    best = alternating_step_times(family, {"tcmrl": ("tcmrl", over), "focal": ("focal", over)}, steps, rounds, data)
+    return {"family": family, "threads": threads, "matmul_precision": precision, "step_s": best,
+            "overhead": best["tcmrl"] / best["focal"] - 1}
 
 
 def format_overhead(res: dict) -> str:
     b = res["step_s"]
-    return (f"{res['family']}: TCMRL {1e3 * b['tcmrl']:.1f} ms/step, FOCAL {1e3 * b['focal']:.1f} ms/step -> "
-            f"TCMRL costs {100 * res['overhead']:+.1f}% over FOCAL")
+    return (f"{res['family']} ({res['matmul_precision']} matmuls): TCMRL {1e3 * b['tcmrl']:.1f} ms/step, "
+            f"FOCAL {1e3 * b['focal']:.1f} ms/step -> TCMRL costs {100 * res['overhead']:+.1f}% over FOCAL")
 
 
 def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all")) -> dict:

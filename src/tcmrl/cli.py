@@ -155,7 +155,7 @@ def cmd_bench(args) -> int:
         res = bench.bench_train(names, threads, args.steps, args.warmup)
         print(json.dumps(res, indent=1) if args.json else bench.format_train(res))
     elif args.bench_command == "overhead":
-        res = bench.bench_overhead(args.family, threads, args.steps, args.rounds, args.data)
+        res = bench.bench_overhead(args.family, threads, args.steps, args.rounds, args.data, args.matmul_precision)
         print(json.dumps(res, indent=1) if args.json else bench.format_overhead(res))
     else:
         res = bench.bench_eval(args.family, threads, args.data)
@@ -267,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     bo.add_argument("--steps", type=int, default=20, help="steps per block")
     bo.add_argument("--rounds", type=int, default=5)
     bo.add_argument("--threads", type=int, default=0)
+    bo.add_argument("--matmul-precision", default="ieee", choices=["ieee", "bf16"],
+                    help="both trainers' matmul_precision (default ieee)")
     bo.add_argument("--json", action="store_true")
     be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")
     be.add_argument("--family", default="point-robot")
