@@ -179,3 +179,20 @@ def test_bench_overhead_times_both_methods(data_file):
     assert set(res["step_s"]) == {"tcmrl", "focal"} and all(t > 0 for t in res["step_s"].values())
     assert res["overhead"] == pytest.approx(res["step_s"]["tcmrl"] / res["step_s"]["focal"] - 1)
     assert "over FOCAL" in bench.format_overhead(res)
+
+
+def test_bench_train_worker_and_eval_report_their_figures(data_file):
+    from tcmrl import bench
+
+    spec = {"family": "point-robot", "method": "focal", "preset": "tiny", "threads": 1, "steps": 2, "warmup": 1,
+            "data": data_file, "overrides": {"matmul_precision": "bf16"} if bf16_matmul_supported() else {}}
+    r = bench._worker(spec)
+    assert r["steps_per_s"] > 0 and r["flops_per_step"] > 0 and 0 < r["peak_rss_gib"] < 4
+    assert r["achieved_flops"] == pytest.approx(r["flops_per_step"] * r["steps_per_s"])
+    r["fraction_of_sgemm_peak"] = r["achieved_flops"] / r["sgemm_peak_flops"]
+    text = bench.format_train({"threads": 1, "sgemm_peak_flops": r["sgemm_peak_flops"], "layer_sgemm_flops": 1e9,
+                               "configs": {"tiny": r}})
+    assert "steps/s" in text and ("bf16-input gemm peak" in text) == bf16_matmul_supported()
+    ev = bench.bench_eval("point-robot", threads=1, data=data_file, splits=("test",))
+    assert ev["test"]["tasks"] == 20 and ev["test"]["speedup"] > 1  # one batch beats 20 one-task calls
+    assert "per-task loop" in bench.format_eval(ev)
