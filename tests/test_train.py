@@ -196,3 +196,16 @@ def test_bench_train_worker_and_eval_report_their_figures(data_file):
     ev = bench.bench_eval("point-robot", threads=1, data=data_file, splits=("test",))
     assert ev["test"]["tasks"] == 20 and ev["test"]["speedup"] > 1  # one batch beats 20 one-task calls
     assert "per-task loop" in bench.format_eval(ev)
+
+
+def test_peak_rss_is_the_process_own_not_its_parents():
+    import subprocess
+    import sys
+
+    from tcmrl.train import peak_rss_gib
+
+    big = np.ones(600 * 2 ** 20 // 8)  # 600 MB resident here; ru_maxrss would hand it to the child
+    child = subprocess.run([sys.executable, "-c", "from tcmrl.train import peak_rss_gib; print(peak_rss_gib())"],
+                           capture_output=True, text=True, check=True)
+    assert float(child.stdout) < peak_rss_gib() - 0.5
+    del big

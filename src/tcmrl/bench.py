@@ -3,9 +3,10 @@
 bench train: for each requested config, in a fresh subprocess (so peak memory is its own), time
 gradient steps and report steps/s, peak RSS, the FLOPs of one step (counted by
 ``torch.utils.flop_counter`` from the matmul shapes, forward and backward) and the achieved FLOP/s,
-next to a torch sgemm peak (2048³ float32) measured in the same subprocess right before and after
-the timed steps, with the same thread count. Configs ending in ``-bf16`` run their float32 matmuls
-on the CPU's bf16 units (``matmul_precision``); for them the gemm peak at that precision is printed too.
+next to a torch sgemm peak (2048³ float32, the best of one measured right before the subprocess
+starts and one in it right after the timed steps), with the same thread count. Configs ending in
+``-bf16`` run their float32 matmuls on the CPU's bf16 units (``matmul_precision``); for them the
+gemm peak at that precision is printed too.
 
 bench overhead: TCMRL's step time over FOCAL's, both in one process, in alternating blocks.
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -68,12 +68,12 @@ def _worker(spec: dict) -> dict:
     from torch.utils.flop_counter import FlopCounterMode
 
     from tcmrl.config import make_train_config
-    from tcmrl.train import Trainer
+    from tcmrl.train import Trainer, peak_rss_gib
 
-    # The sgemm peak right before and after the timed steps (best of both): this machine's speed drifts
-    # by tens of percent over minutes (other tenants), so one peak per run misstates the share. The first
-    # is taken before the trainer exists so that its buffers do not add to the training's peak RSS.
-    peak = sgemm_peak(spec["threads"])
+    # The sgemm peak after the timed steps; bench_train takes another right before this subprocess
+    # starts and uses the best of both: this machine's speed drifts by tens of percent over minutes (other
+    # tenants), so one peak per run misstates the share. None is taken here before the steps: the 2048^2
+    # buffers would stay in this process's heap and add ~30 MB to the training's peak RSS (measured).
     cfg = make_train_config(spec["family"], spec["method"], preset=spec.get("preset", ""), data=spec["data"],
                             eval_every=0, **spec.get("overrides", {}))
     with tempfile.TemporaryDirectory() as d:
@@ -86,8 +86,8 @@ def _worker(spec: dict) -> dict:
             tr.train_step()
         dt = time.perf_counter() - t
         # peak RSS of the training itself, read before the FLOP counter (which keeps its own records) runs
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20
-        peak = max(peak, sgemm_peak(spec["threads"]))
+        rss = peak_rss_gib()
+        peak = sgemm_peak(spec["threads"])
         with FlopCounterMode(display=False) as fc:
             tr.train_step()
         flops = fc.get_total_flops()
@@ -123,9 +123,11 @@ def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: d
         family, method, preset, overrides = BENCH_CONFIGS[name]
         spec = {"family": family, "method": method, "preset": preset, "overrides": overrides, "threads": threads,
                 "steps": steps, "warmup": warmup, "data": bench_data(family, (data or {}).get(family))}
+        before = sgemm_peak(threads)
         out = subprocess.run([sys.executable, "-m", "tcmrl.bench", "_worker", json.dumps(spec)], check=True,
                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
         r = json.loads(out.stdout.strip().splitlines()[-1])
+        r["sgemm_peak_flops"] = max(before, r["sgemm_peak_flops"])
         r["fraction_of_sgemm_peak"] = r["achieved_flops"] / r["sgemm_peak_flops"]
         res["configs"][name] = r
     return res

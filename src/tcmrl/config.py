@@ -73,6 +73,7 @@ class TrainConfig:
     checkpoint_every: int = 2_000
     torch_threads: int = 0  # 0 = torch default
     matmul_precision: str = "ieee"  # "bf16": float32 matmuls on the CPU's bf16 units (opt-in, see nets.py)
+    malloc_mmap_threshold_mib: int = 16  # glibc: pin the mmap threshold (train.pin_mmap_threshold); 0 = leave it
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
@@ -142,6 +143,8 @@ def check(cfg: TrainConfig) -> None:
         raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
     if cfg.matmul_precision not in ("ieee", "bf16"):
         raise ConfigError(f"config field 'matmul_precision' must be 'ieee' or 'bf16', got '{cfg.matmul_precision}'")
+    if cfg.malloc_mmap_threshold_mib < 0:
+        raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")

@@ -16,6 +16,7 @@ continues from the checkpoint with bit-identical results to an uninterrupted run
 
 from __future__ import annotations
 
+import ctypes
 import json
 import math
 import os
@@ -40,6 +41,37 @@ from tcmrl.rl import ActorCritic
 CHECKPOINT = "checkpoint.pt"
 
 
+def pin_mmap_threshold(mib: int) -> bool:
+    """Pin glibc's mmap threshold at ``mib`` MiB for this process (returns whether it was set).
+
+    By default glibc raises the threshold to the size of every large block freed (up to 32 MiB), after
+    which freed activation buffers below that stay in the heap, and peak RSS runs ~0.15 GiB above the
+    live tensors (peer-equivalent: 0.52 GiB RSS for a 0.36 GiB live peak). At 16 MiB the largest
+    buffers go back to the OS when freed (peer-equivalent 0.48-0.49 GiB; docs/results.md). An explicit
+    MALLOC_MMAP_THRESHOLD_ in the environment wins; other C libraries are left alone.
+    """
+    if mib <= 0 or "MALLOC_MMAP_THRESHOLD_" in os.environ:
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(-3, mib << 20))  # -3 = M_MMAP_THRESHOLD
+
+
+def peak_rss_gib() -> float:
+    """This process's peak resident memory (Linux VmHWM). Not ``ru_maxrss``: Linux carries that over
+    ``exec`` from the parent, so a subprocess of a large parent reports the parent's peak (measured)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 2 ** 20  # kB
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # elsewhere: the best there is
+
+
 def _write_json(path: str, obj) -> None:
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as fh:
@@ -52,6 +84,7 @@ class Trainer:
         self.cfg, self.run_dir = cfg, run_dir
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
+        pin_mmap_threshold(cfg.malloc_mmap_threshold_mib)
         if cfg.matmul_precision == "bf16" and not bf16_matmul_supported():
             raise ConfigError("config field 'matmul_precision' = 'bf16' needs a CPU with bf16 matmul units "
                               "(AMX or AVX512-BF16); this one has none")
@@ -234,7 +267,7 @@ class Trainer:
             log.close()
         summary = {"step": self.step, "train_time_s": self.train_time,
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
-                   "peak_rss_gib_this_process": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20,
+                   "peak_rss_gib_this_process": peak_rss_gib(),
                    "torch_threads": torch.get_num_threads()}
         _write_json(os.path.join(self.run_dir, "train_summary.json"), summary)
         return summary
