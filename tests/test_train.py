@@ -209,3 +209,18 @@ def test_peak_rss_is_the_process_own_not_its_parents():
                            capture_output=True, text=True, check=True)
     assert float(child.stdout) < peak_rss_gib() - 0.5
     del big
+
+
+def test_pin_mmap_threshold_respects_zero_and_the_environment(monkeypatch):
+    from tcmrl.train import pin_mmap_threshold
+
+    assert pin_mmap_threshold(0) is False
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
+    assert pin_mmap_threshold(16) is False  # the user's own setting wins
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
+    import platform
+
+    if platform.libc_ver()[0] == "glibc":
+        assert pin_mmap_threshold(16) is True
+    with pytest.raises(ConfigError, match="malloc_mmap_threshold_mib"):
+        make_train_config("point-robot", malloc_mmap_threshold_mib=-1)

@@ -108,6 +108,8 @@ BENCH_CONFIGS = {
     "point-peer-equivalent": ("point-robot", "tcmrl", "peer-equivalent", {}),
     "cheetah-paper": ("cheetah-vel", "tcmrl", "", {}),
     "cheetah-paper-focal": ("cheetah-vel", "focal", "", {}),
+    # glibc's mmap threshold pinned at 16 MiB (less peak RSS, slower; TrainConfig.malloc_mmap_threshold_mib)
+    "point-peer-equivalent-pin16": ("point-robot", "tcmrl", "peer-equivalent", {"malloc_mmap_threshold_mib": 16}),
     # the same with float32 matmuls on the CPU's bf16 units (TrainConfig.matmul_precision, opt-in)
     "point-paper-bf16": ("point-robot", "tcmrl", "", {"matmul_precision": "bf16"}),
     "point-peer-equivalent-bf16": ("point-robot", "tcmrl", "peer-equivalent", {"matmul_precision": "bf16"}),

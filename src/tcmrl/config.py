@@ -73,7 +73,8 @@ class TrainConfig:
     checkpoint_every: int = 2_000
     torch_threads: int = 0  # 0 = torch default
     matmul_precision: str = "ieee"  # "bf16": float32 matmuls on the CPU's bf16 units (opt-in, see nets.py)
-    malloc_mmap_threshold_mib: int = 16  # glibc: pin the mmap threshold (train.pin_mmap_threshold); 0 = leave it
+    malloc_mmap_threshold_mib: int = 0  # glibc: pin the mmap threshold at this many MiB (train.pin_mmap_threshold;
+    # 16: ~0.03 GiB less peak RSS for 3-12% speed, docs/results.md); 0 = glibc's own dynamic threshold
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
