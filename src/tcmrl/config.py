@@ -74,7 +74,7 @@ class TrainConfig:
     torch_threads: int = 0  # 0 = torch default
     matmul_precision: str = "ieee"  # "bf16": float32 matmuls on the CPU's bf16 units (opt-in, see nets.py)
     malloc_mmap_threshold_mib: int = 0  # glibc: pin the mmap threshold at this many MiB (train.pin_mmap_threshold;
-    # 16: ~0.03 GiB less peak RSS for 3-12% speed, docs/results.md); 0 = glibc's own dynamic threshold
+    # 16: 0.02-0.04 GiB less peak RSS, speed -12% to +6% as measured, docs/results.md); 0 = glibc default
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)

@@ -48,8 +48,8 @@ def pin_mmap_threshold(mib: int) -> bool:
     which freed activation buffers below that stay in the heap, and peak RSS runs ~0.15 GiB above the
     live tensors (peer-equivalent: 0.51-0.54 GiB RSS for a 0.36 GiB live peak). At 16 MiB the largest
     buffers go back to the OS when freed (peer-equivalent 0.49-0.50 GiB), but are page-faulted afresh
-    each step (3-12% slower; docs/results.md), so it is opt-in. An explicit MALLOC_MMAP_THRESHOLD_ in
-    the environment wins; other C libraries are left alone.
+    each step (-12% to +6% speed in three A/B runs; docs/results.md), so it is opt-in. An explicit
+    MALLOC_MMAP_THRESHOLD_ in the environment wins; other C libraries are left alone.
     """
     if mib <= 0 or "MALLOC_MMAP_THRESHOLD_" in os.environ:
         return False
