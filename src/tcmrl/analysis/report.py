@@ -318,8 +318,9 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                              task_scalar=scal, scalar_name="task parameter (1-D summary)")
             md.append(f"![t-SNE]({os.path.basename(path)})")
     md += _landscape_table(main, out_dir)
+    prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
     md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}, K={r['K']}, seed "
-                                 f"{r['cfg']['seed']}, step {r['res']['step']})" for r in runs]
+                                 f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)})" for r in runs]
     text = "\n".join(md) + "\n"
     path = os.path.join(out_dir, "report.md")
     with open(f"{path}.tmp-{os.getpid()}", "w") as fh:
