@@ -7,6 +7,7 @@ import os
 import sys
 import time
 
+from tcmrl.config import MATMUL_PRECISIONS
 from tcmrl.errors import TcmrlError
 
 
@@ -267,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     bo.add_argument("--steps", type=int, default=20, help="steps per block")
     bo.add_argument("--rounds", type=int, default=5)
     bo.add_argument("--threads", type=int, default=0)
-    bo.add_argument("--matmul-precision", default="ieee", choices=["ieee", "bf16"],
+    bo.add_argument("--matmul-precision", default="ieee", choices=MATMUL_PRECISIONS,
                     help="both trainers' matmul_precision (default ieee)")
     bo.add_argument("--json", action="store_true")
     be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")

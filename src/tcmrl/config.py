@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 from tcmrl.errors import ConfigError
 
+MATMUL_PRECISIONS = ("ieee", "bf16")  # TrainConfig.matmul_precision (tcmrl.nets.matmul_precision)
+
 
 @dataclass
 class TrainConfig:
@@ -142,8 +144,9 @@ def make_train_config(family: str, method: str = "tcmrl", preset: str = "", vari
 def check(cfg: TrainConfig) -> None:
     if cfg.K < 2:
         raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
-    if cfg.matmul_precision not in ("ieee", "bf16"):
-        raise ConfigError(f"config field 'matmul_precision' must be 'ieee' or 'bf16', got '{cfg.matmul_precision}'")
+    if cfg.matmul_precision not in MATMUL_PRECISIONS:
+        raise ConfigError(f"config field 'matmul_precision' must be one of {MATMUL_PRECISIONS}, "
+                          f"got '{cfg.matmul_precision}'")
     if cfg.malloc_mmap_threshold_mib < 0:
         raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):

@@ -14,10 +14,10 @@ from torch import nn
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
-# TrainConfig.matmul_precision: "ieee" = float32 matmuls in full float32 (the default, exact);
-# "bf16" = float32 tensors, but oneDNN rounds matmul inputs to bfloat16 and accumulates in float32 on
-# the CPU's bf16 units (AMX / AVX512-BF16): the CPU's analogue of TF32 on GPUs, ~4x the sgemm rate here.
-MATMUL_PRECISIONS = ("ieee", "bf16")
+# TrainConfig.matmul_precision (tcmrl.config.MATMUL_PRECISIONS): "ieee" = float32 matmuls in full
+# float32 (the default, exact); "bf16" = float32 tensors, but oneDNN rounds matmul inputs to bfloat16 and
+# accumulates in float32 on the CPU's bf16 units (AMX / AVX512-BF16): the CPU's analogue of TF32 on
+# GPUs, ~4x the sgemm rate here.
 
 
 def bf16_matmul_supported() -> bool:
@@ -26,7 +26,7 @@ def bf16_matmul_supported() -> bool:
 
 @contextlib.contextmanager
 def matmul_precision(precision: str):
-    """Run the block with float32 matmuls at ``precision`` (see MATMUL_PRECISIONS); restores the old one."""
+    """Run the block with float32 matmuls at ``precision`` ("ieee" | "bf16"); restores the old one."""
     knob = torch.backends.mkldnn.matmul
     old = knob.fp32_precision
     knob.fp32_precision = precision
