@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from tcmrl.methods.focal import distance_metric_loss
+from tcmrl.methods.focal import distance_metric_loss, focal_code_loss
 from tcmrl.methods.tcmrl import characteristic_metric_loss, cyclic_losses, draw_cm_triples, estimator_losses
 from tcmrl.nets import mlp
 
@@ -33,23 +33,61 @@ def _grad(fn, *xs):
 # -- L_Dm (Eq. 20) -----------------------------------------------------------------------------
 
 
-def slow_dm(c, labels, zeta, eps):
-    terms = []
+def slow_dm(c, labels, zeta, eps, agg="pooled"):
+    pos, neg = [], []
     for i in range(len(c)):
         for j in range(i + 1, len(c)):
             d2 = sum((c[i, k] - c[j, k]) ** 2 for k in range(c.shape[1]))
-            terms.append(d2 if labels[i] == labels[j] else zeta / (d2 + eps))
-    return sum(terms) / len(terms)
+            if labels[i] == labels[j]:
+                pos.append(d2)
+            else:
+                neg.append(zeta / (d2 + eps))
+    if agg == "pooled":
+        return sum(pos + neg) / len(pos + neg)
+    return (sum(pos) / len(pos) if pos else 0.0) + (sum(neg) / len(neg) if neg else 0.0)
+
+
+def slow_focal_code(c, labels, zeta=1.0, eps=0.1):
+    pos, neg, n_pos, n_neg = 0.0, 0.0, 0, 0
+    d = c.shape[1]
+    for i in range(len(c)):
+        for j in range(i + 1, len(c)):
+            m2 = sum((c[i, k] - c[j, k]) ** 2 for k in range(d)) / d
+            if labels[i] == labels[j]:
+                pos, n_pos = pos + torch.sqrt(m2 + 1e-3), n_pos + 1
+            else:
+                neg, n_neg = neg + zeta / (m2 + eps), n_neg + 1
+    return pos / (n_pos + 1e-3) + neg / (n_neg + 1e-3)
 
 
 def test_distance_metric_loss_matches_loop():
     g = torch.Generator().manual_seed(0)
     c = torch.randn(10, 4, generator=g)
     labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3, 0, 4])
-    v, gv = _grad(lambda x: distance_metric_loss(x, labels, 1.5, 0.1), c)
-    s, gs = _grad(lambda x: slow_dm(x, labels.tolist(), 1.5, 0.1), c)
+    for agg in ("pooled", "separate"):
+        v, gv = _grad(lambda x: distance_metric_loss(x, labels, 1.5, 0.1, agg), c)
+        s, gs = _grad(lambda x: slow_dm(x, labels.tolist(), 1.5, 0.1, agg), c)
+        torch.testing.assert_close(v, s)
+        torch.testing.assert_close(gv[0], gs[0])
+    # separate means weigh the 3 same-task pairs like the 42 different-task ones: attraction counts more
+    pooled = distance_metric_loss(c, labels, 1.5, 0.1, "pooled")
+    assert distance_metric_loss(c, labels, 1.5, 0.1, "separate") != pooled
+
+
+def test_focal_code_loss_matches_loop_and_hand_values():
+    g = torch.Generator().manual_seed(3)
+    c = torch.randn(9, 5, generator=g)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 0, 4])
+    v, gv = _grad(lambda x: focal_code_loss(x, labels), c)
+    s, gs = _grad(lambda x: slow_focal_code(x, labels.tolist()), c)
     torch.testing.assert_close(v, s)
     torch.testing.assert_close(gv[0], gs[0])
+    # BASELINES.md §4: different-task contexts (0, 0) and (1, 1) give 1 / 1.1 / 1.001 = 0.9082
+    two = focal_code_loss(torch.tensor([[0.0, 0.0], [1.0, 1.0]]), torch.tensor([0, 1]))
+    assert two.item() == pytest.approx(1 / 1.1 / 1.001) and round(two.item(), 4) == 0.9082
+    # a same-task copy of the first adds a positive pair sqrt(1e-3) / 1.001 (and a second negative pair)
+    three = focal_code_loss(torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]]), torch.tensor([0, 1, 0]))
+    assert three.item() == pytest.approx(math.sqrt(1e-3) / 1.001 + 2 / 1.1 / 2.001)
 
 
 # -- L_r, L_s (Eq. 2) --------------------------------------------------------------------------

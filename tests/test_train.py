@@ -79,9 +79,11 @@ def test_ablation_switches_remove_losses(data_file, tmp_path):
 needs_bf16 = pytest.mark.skipif(not bf16_matmul_supported(), reason="no bf16 matmul units on this CPU")
 
 
-@pytest.mark.parametrize("precision", ["ieee", pytest.param("bf16", marks=needs_bf16)])
-def test_resume_gives_identical_results(data_file, tmp_path, precision):
-    cfg = lambda steps: _cfg(data_file, steps=steps, checkpoint_every=20, matmul_precision=precision)  # noqa: E731
+@pytest.mark.parametrize("precision,brac", [("ieee", False), ("ieee", True), pytest.param("bf16", False, marks=needs_bf16)])
+def test_resume_gives_identical_results(data_file, tmp_path, precision, brac):
+    # brac=True: the dual critic, its fresh policy samples, its penalty's mixing draws and alpha resume too
+    cfg = lambda steps: _cfg(data_file, steps=steps, checkpoint_every=20, matmul_precision=precision,  # noqa: E731
+                             brac=brac)
     full = Trainer(cfg(40), str(tmp_path / "full"))
     full.fit(progress=False)
     part = Trainer(cfg(40), str(tmp_path / "part"))
@@ -92,6 +94,8 @@ def test_resume_gives_identical_results(data_file, tmp_path, precision):
     resumed = Trainer(cfg(40), str(tmp_path / "part2"), resume=True)
     assert resumed.step == 20
     resumed.fit(progress=False)
+    if brac:
+        assert full.ac.alpha.item() != full.cfg.alpha_init
     for a, b in [(full.encoder, resumed.encoder), (full.ac, resumed.ac), (full.method, resumed.method)]:
         for (k, v), (_, w) in zip(a.state_dict().items(), b.state_dict().items()):
             assert torch.equal(v, w), k

@@ -13,6 +13,15 @@ from dataclasses import dataclass
 from tcmrl.errors import ConfigError
 
 MATMUL_PRECISIONS = ("ieee", "bf16")  # TrainConfig.matmul_precision (tcmrl.nets.matmul_precision)
+# Choices of the string-valued fields (checked by ``check``).
+CHOICES: dict[str, tuple[str, ...]] = {
+    "matmul_precision": MATMUL_PRECISIONS,
+    "alpha_optim": ("sgd", "adam"),
+    "divergence": ("kl", "kl-exp"),
+    "enc_out": ("tanh", "linear"),
+    "dm_form": ("paper", "code"),
+    "dm_agg": ("separate", "pooled"),
+}
 
 
 @dataclass
@@ -34,6 +43,9 @@ class TrainConfig:
     hidden: int = 256
     n_hidden: int = 3
     latent: int = 20
+    enc_hidden: int = 0  # context encoder width; 0 = ``hidden`` (the reference: 200)
+    enc_layers: int = 0  # context encoder hidden layers; 0 = ``n_hidden`` (the reference: 3)
+    enc_out: str = "tanh"  # "tanh": bounded contexts, as the whole lineage (SPEC §7); "linear": sessions 1-3
     # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
     lr: float = 3e-4
     gamma: float = 0.99
@@ -43,8 +55,16 @@ class TrainConfig:
     brac: bool = True
     alpha_init: float = 50.0
     alpha_max: float = 2000.0
-    alpha_lr: float = 1e-3
+    # alpha_raw <- alpha_raw + alpha_lr (D̂ - target), clipped to [0, alpha_max] where used (SPEC §7, CSRO);
+    # "adam": Adam on alpha * (target - D̂) at alpha_lr, the stored value clipped (sessions 1-3; moves ~alpha_lr a step)
+    alpha_optim: str = "sgd"
+    alpha_lr: float = 1.0
     target_divergence: float = 0.05
+    # "kl": BRAC's softplus dual E_b[-softplus D(s,a)] + E_pi[log(softplus D(s,ã) + 1e-8)] + 1 with the output
+    # penalty (SPEC §7); "kl-exp": E_pi[D] - E_b[exp(D - 1)], unpenalised (sessions 1-3)
+    divergence: str = "kl"
+    dual_penalty: float = 5.0  # "kl": weight of E[max(|D(s, a_mix)| - 1, 0)^2], a_mix between beta's and pi's actions
+    dual_fresh_samples: bool = True  # a new policy sample for each of the dual_iters steps (False: one shared)
     dual_iters: int = 3  # c_iter
     dual_lr: float = 1e-4
     dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
@@ -66,6 +86,11 @@ class TrainConfig:
     cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
     dm_zeta: float = 1.0
     dm_eps: float = 0.1
+    # L_Dm: "paper" = Eq. 20 per pair; "code" = FOCAL's code form (L_FOCAL^code, BASELINES.md; FOCAL's default)
+    dm_form: str = "paper"
+    # "separate": mean over same-task pairs + mean over different-task pairs (FOCAL's code, SPEC §7);
+    # "pooled": one mean over all pairs (sessions 1-3). The "code" form is always separate.
+    dm_agg: str = "separate"
     # -- meta-testing (Algorithm 2, SPEC §5) -------------------------------------------------
     eval_every: int = 5_000  # gradient steps between evaluations during training (0 = never)
     adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
@@ -92,6 +117,20 @@ FAMILY_DEFAULTS: dict[str, dict] = {
     "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=8, latent=40, steps=100_000),
     "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, K=32, steps=200_000),
     "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, K=4, steps=100_000),
+}
+
+# Per-method defaults, applied after FAMILY_DEFAULTS: FOCAL runs in its own code's form with the
+# lineage's weight 10 (CSRO / IDAQ / ER-TRL w_FOCAL, BASELINES.md §10; SPEC §7).
+METHOD_DEFAULTS: dict[str, dict] = {
+    "tcmrl": {},
+    "focal": dict(dm_form="code", w_dm=10.0),
+}
+
+# Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
+# the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).
+LEGACY_VALUES: dict[str, object] = {
+    "alpha_optim": "adam", "divergence": "kl-exp", "dual_penalty": 0.0, "dual_fresh_samples": False,
+    "enc_hidden": 0, "enc_layers": 0, "enc_out": "linear", "dm_form": "paper", "dm_agg": "pooled",
 }
 
 # Named presets. ``peer-equivalent``: the per-step computation of the field's public TCMRL code at
@@ -135,7 +174,8 @@ def make_train_config(family: str, method: str = "tcmrl", preset: str = "", vari
     bad = sorted(set(overrides) - names)
     if bad:
         raise ConfigError(f"unknown train config field(s) {bad}")
-    values = {**FAMILY_DEFAULTS[family], **(PRESETS[preset] if preset else {}), **VARIANTS[variant], **overrides}
+    values = {**FAMILY_DEFAULTS[family], **METHOD_DEFAULTS.get(method, {}), **(PRESETS[preset] if preset else {}),
+              **VARIANTS[variant], **overrides}
     cfg = TrainConfig(family=family, method=method, preset=preset, **values)
     check(cfg)
     return cfg
@@ -144,14 +184,17 @@ def make_train_config(family: str, method: str = "tcmrl", preset: str = "", vari
 def check(cfg: TrainConfig) -> None:
     if cfg.K < 2:
         raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
-    if cfg.matmul_precision not in MATMUL_PRECISIONS:
-        raise ConfigError(f"config field 'matmul_precision' must be one of {MATMUL_PRECISIONS}, "
-                          f"got '{cfg.matmul_precision}'")
+    for k, options in CHOICES.items():
+        if getattr(cfg, k) not in options:
+            raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")
     if cfg.malloc_mmap_threshold_mib < 0:
         raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
+    for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr"):
+        if getattr(cfg, k) < 0:
+            raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
 
 
 def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
@@ -171,6 +214,6 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
 
 def load_config(path: str) -> TrainConfig:
     raw = read_json_fields(path, {f.name for f in dataclasses.fields(TrainConfig)}, "config")
-    cfg = TrainConfig(**raw)
+    cfg = TrainConfig(**{**LEGACY_VALUES, **raw})
     check(cfg)
     return cfg

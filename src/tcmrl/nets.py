@@ -114,15 +114,25 @@ def polyak_(target: nn.Module, source: nn.Module, tau: float) -> None:
 class ContextEncoder(nn.Module):
     """e(h^t): one MLP applied to every transition h^t = (s, a, r, s'), giving c^t (paper Eq. 1).
 
-    The context of a set of transitions is the (masked) mean of their c^t.
+    The context of a set of transitions is the (masked) mean of their c^t. ``out="tanh"`` bounds
+    every c^t to (-1, 1)^z, as every code base of the lineage does (SPEC §7); "linear" leaves it free.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int):
+    def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh"):
         super().__init__()
+        if out not in ("tanh", "linear"):
+            raise ValueError(f"encoder output must be 'tanh' or 'linear', got {out!r}")
+        self.out = out
         self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden)
 
+    @classmethod
+    def from_config(cls, cfg, obs_dim: int, act_dim: int) -> ContextEncoder:
+        return cls(obs_dim, act_dim, cfg.latent, cfg.enc_hidden or cfg.hidden, cfg.enc_layers or cfg.n_hidden,
+                   cfg.enc_out)
+
     def forward(self, obs, act, rew, next_obs) -> torch.Tensor:
-        return self.net(torch.cat([obs, act, rew, next_obs], -1))
+        c = self.net(torch.cat([obs, act, rew, next_obs], -1))
+        return torch.tanh(c) if self.out == "tanh" else c
 
     @staticmethod
     def aggregate(c_t: torch.Tensor, mask: torch.Tensor, dims) -> torch.Tensor:

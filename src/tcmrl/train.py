@@ -5,9 +5,10 @@ One gradient step on a meta-batch of B distinct training tasks:
   2. c^t = e(h^t) for every context transition; sequence contexts c_{i,j} and task context c_i are
      masked means (Eq. 1);
   3. the method's loss on the contexts (TCMRL: Eq. 2, 9, 15 and 20; FOCAL: Eq. 20);
-  4. BRAC: the dual critic D takes ``dual_iters`` steps; then the SAC losses with c_i detached;
+  4. BRAC: the dual critic D takes ``dual_iters`` steps (rl/brac_sac.py); then the SAC losses with c_i detached;
   5. backward of the method loss (right after step 3, freeing the encoder's graph early), backward of
-     the SAC losses, one Adam step for both; alpha and the V target follow.
+     the SAC losses, one Adam step for both; alpha (a plain step toward the target divergence, SPEC §7)
+     and the V target follow.
 
 ``Trainer(cfg, run_dir).fit()`` writes ``config.json``, ``metrics.jsonl``/``.csv``, TensorBoard
 under ``tb/``, and ``checkpoint.pt`` (atomic) every ``checkpoint_every`` steps; ``resume=True``
@@ -108,7 +109,7 @@ class Trainer:
         obs_dim, act_dim = ds.obs_dim, ds.act_dim
         with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
             torch.manual_seed(cfg.seed)
-            self.encoder = ContextEncoder(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden)
+            self.encoder = ContextEncoder.from_config(cfg, obs_dim, act_dim)
             self.ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
             self.method = get_method(cfg.method)(cfg, obs_dim, act_dim)
         # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
@@ -173,26 +174,20 @@ class Trainer:
 
         div = pi_out = None
         if cfg.brac or cfg.train_dual_without_brac:
-            pi_out = self.ac.pi(sc, generator=self.gen)  # one policy sample serves D and the actor loss
-            a_pi = pi_out[0].detach()
-            for _ in range(cfg.dual_iters):
-                loss_d, div = self.ac.dual_loss(sc, a, a_pi, cfg.dual_gp, self.gen)
-                self.opt_dual.zero_grad(set_to_none=True)
-                loss_d.backward()
-                self.opt_dual.step()
+            a_shared = None
+            if not cfg.dual_fresh_samples:  # one policy sample serves D and the actor loss (sessions 1-3)
+                pi_out = self.ac.pi(sc, generator=self.gen)
+                a_shared = pi_out[0].detach()
+            div = self.ac.update_dual(sc, a, cfg, self.opt_dual, self.gen, a_pi=a_shared)
             logs["divergence"] = div.item()
 
         rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen, pi_out)
         rl_loss.backward()
         self.opt.step()
         if cfg.brac:  # alpha rises when the divergence exceeds its target
-            loss_alpha = self.ac.alpha * (cfg.target_divergence - div)
-            self.opt_alpha.zero_grad(set_to_none=True)
-            loss_alpha.backward()
-            self.opt_alpha.step()
-            with torch.no_grad():
-                self.ac.alpha.clamp_(0.0, cfg.alpha_max)
-            logs["alpha"] = self.ac.alpha.item()
+            # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂
+            self.ac.adapt_alpha(rl_logs.get("divergence_pi", div), cfg, self.opt_alpha)
+            logs["alpha"] = self.ac.alpha_used(cfg).item()
         self.ac.update_targets(cfg.tau)
         logs.update(rl_logs, loss_context=method_loss.item())
         return logs

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from tcmrl.methods.base import ContextBatch, ContextMethod, register
-from tcmrl.methods.focal import distance_metric_loss
+from tcmrl.methods.focal import dm_loss
 from tcmrl.nets import mlp
 
 CASES = ("all_equal", "two_equal", "all_distinct")
@@ -180,7 +180,7 @@ class TCMRL(ContextMethod):
         total = cfg.w_r * l_r + cfg.w_s * l_s
         logs.update(L_r=l_r.item(), L_s=l_s.item())
         if cfg.w_dm:
-            l_dm = distance_metric_loss(c, labels, cfg.dm_zeta, cfg.dm_eps)
+            l_dm = dm_loss(c, labels, cfg)
             total = total + cfg.w_dm * l_dm
             logs["L_Dm"] = l_dm.item()
         if cfg.w_cm:

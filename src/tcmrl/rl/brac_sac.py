@@ -1,18 +1,28 @@
-"""Context-conditioned offline SAC with BRAC behaviour regularisation (FOCAL/CSRO backbone, SPEC §3).
+"""Context-conditioned offline SAC with BRAC behaviour regularisation (FOCAL/CSRO backbone, SPEC §3, §7).
 
 Networks (all take the context c, detached: the encoder learns only from its own losses):
     policy  pi(a | s, c)   tanh-Gaussian
     Q1, Q2  Q(s, a, c)     one 2-member ensemble (a single batched matmul)
     V, V̄    V(s, c)        with a Polyak target (tau)
-    D       D(s, a, c)     dual critic: Fenchel-dual estimate of KL(pi || beta) (BRAC)
+    D       D(s, a, c)     dual critic: a variational estimate D̂ of KL(pi || beta) (BRAC)
 
-Losses on a batch of transitions (s, a, r, s', terminated) with contexts c:
+Losses on a batch of transitions (s, a ~ beta, r, s', terminated) with contexts c, ã ~ pi(. | s, c):
     Q target  y = reward_scale * r + gamma * (1 - terminated) * V̄(s', c)     (truncation is not terminal)
     L_Q       = (Q1(s, a) - y)^2 + (Q2(s, a) - y)^2
-    V target  = min_k Qk(s, ã) - log pi(ã | s),   ã ~ pi(. | s, c)
-    L_pi      = log pi(ã) - min_k Qk(s, ã) + alpha * D(s, ã)  + policy_reg * (mu^2 + log_std^2)
-    L_D       = -( E_pi[D(s, ã)] - E_beta[exp(D(s, a) - 1)] ) + dual_gp * gradient penalty
-    alpha    <- clip(alpha - alpha_lr * d/dalpha[alpha * (target_divergence - D̂)], 0, alpha_max)
+    V target  = min_k Qk(s, ã) - log pi(ã | s)
+    L_pi      = log pi(ã) - min_k Qk(s, ã) + clip(alpha, 0, alpha_max) * D̂(s, ã) + policy_reg (mu^2 + log_std^2)
+
+Divergence (``divergence``):
+    "kl"     D̂ = E_beta[-softplus D(s, a)] + E_pi[log(softplus D(s, ã) + 1e-8)] + 1   (BRAC's "kl" dual as
+             CSRO computes it: a lower bound of KL(pi || beta), tight at softplus D = pi / beta)
+             L_D = -D̂ + dual_penalty * E[max(|D(s, a_mix)| - 1, 0)^2],  a_mix = u a + (1 - u) ã, u ~ U(0, 1)
+    "kl-exp" D̂ = E_pi[D(s, ã)] - E_beta[exp(D(s, a) - 1)],  L_D = -D̂  (the Fenchel dual; sessions 1-3)
+    D takes ``dual_iters`` Adam steps per gradient step, each on a fresh ã (``dual_fresh_samples``).
+Alpha (``alpha_optim``):
+    "sgd"   alpha_raw <- alpha_raw + alpha_lr * (D̂ - target_divergence), alpha_lr = 1 (CSRO): a plain
+            gradient step on alpha_raw * (target - D̂); clipped to [0, alpha_max] only where it is used.
+    "adam"  Adam on alpha * (target - D̂), the stored value clipped (sessions 1-3: it moves ~alpha_lr a
+            step whatever the divergence, so BRAC was in effect off).
 The Q/V/pi losses use disjoint parameters (Q and D are frozen inside L_pi), so one backward of their
 sum gives every network exactly its own gradient.
 """
@@ -22,6 +32,7 @@ from __future__ import annotations
 import copy
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from tcmrl.nets import ensemble_mlp, mlp, polyak_, tanh_gaussian
@@ -71,36 +82,88 @@ class ActorCritic(nn.Module):
         self.qf.requires_grad_(False)
         self.dual.requires_grad_(False)
         q_pi = self.q(sc, a_pi).min(0).values
-        div = self.dual(torch.cat([sc, a_pi], -1)).squeeze(-1) if brac else None
+        if brac and cfg.divergence == "kl":
+            with torch.no_grad():
+                beta_term = -F.softplus(self.dual(torch.cat([sc, a], -1)).squeeze(-1))
+            div = beta_term + self._log_softplus(self.dual(torch.cat([sc, a_pi], -1)).squeeze(-1)) + 1.0
+        elif brac:
+            div = self.dual(torch.cat([sc, a_pi], -1)).squeeze(-1)
         self.qf.requires_grad_(True)
         self.dual.requires_grad_(True)
 
         v_target = (q_pi - logp).detach()
         loss_v = ((self.vf(sc).squeeze(-1) - v_target) ** 2).mean()
         loss_pi = (logp - q_pi).mean()
+        logs = {}
         if brac:
-            loss_pi = loss_pi + self.alpha.detach().clamp(min=0) * div.mean()
+            loss_pi = loss_pi + self.alpha_used(cfg).detach() * div.mean()
+            if cfg.divergence == "kl":
+                logs["divergence_pi"] = div.mean().item()  # D̂ at this step's own policy sample
         loss_pi = loss_pi + cfg.policy_reg * ((mean ** 2).mean() + (log_std ** 2).mean())
-        logs = {"loss_q": loss_q.item() / 2, "loss_v": loss_v.item(), "loss_pi": loss_pi.item(),
-                "q_mean": q_data.mean().item(), "log_pi": logp.mean().item()}
+        logs.update({"loss_q": loss_q.item() / 2, "loss_v": loss_v.item(), "loss_pi": loss_pi.item(),
+                     "q_mean": q_data.mean().item(), "log_pi": logp.mean().item()})
         return loss_q + loss_v + loss_pi, logs
 
-    def dual_estimate(self, sc, a_beta, a_pi) -> torch.Tensor:
-        """Fenchel dual of KL(pi || beta): E_pi[T] - E_beta[exp(T - 1)] (BRAC's 'kl' divergence)."""
-        t_pi = self.dual(torch.cat([sc, a_pi], -1))
-        t_beta = self.dual(torch.cat([sc, a_beta], -1))
-        return t_pi.mean() - torch.exp(t_beta - 1.0).mean()
+    @staticmethod
+    def _log_softplus(x: torch.Tensor) -> torch.Tensor:
+        return torch.log(F.softplus(x) + 1e-8)
 
-    def dual_loss(self, sc, a_beta, a_pi, gp_weight: float, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
-        est = self.dual_estimate(sc, a_beta, a_pi)
+    def alpha_used(self, cfg) -> torch.Tensor:
+        """The alpha the policy loss uses: the stored value clipped to [0, alpha_max] (SPEC §7)."""
+        return self.alpha.clamp(0.0, cfg.alpha_max)
+
+    def dual_estimate(self, sc, a_beta, a_pi, form: str = "kl") -> torch.Tensor:
+        """D̂ of KL(pi || beta) on a batch (a scalar); ``form`` as in the module docstring."""
+        t_pi = self.dual(torch.cat([sc, a_pi], -1)).squeeze(-1)
+        t_beta = self.dual(torch.cat([sc, a_beta], -1)).squeeze(-1)
+        if form == "kl":
+            return (-F.softplus(t_beta)).mean() + self._log_softplus(t_pi).mean() + 1.0
+        if form == "kl-exp":
+            return t_pi.mean() - torch.exp(t_beta - 1.0).mean()
+        raise ValueError(f"unknown divergence form {form!r}")
+
+    def dual_loss(self, sc, a_beta, a_pi, cfg, generator=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """L_D = -D̂ (+ the "kl" output penalty, + BRAC's gradient penalty if ``dual_gp``); returns (L_D, D̂)."""
+        est = self.dual_estimate(sc, a_beta, a_pi, cfg.divergence)
         loss = -est
-        if gp_weight > 0:  # BRAC's gradient penalty on actions interpolated between beta and pi
-            eps = torch.rand(a_beta.shape[:-1] + (1,), generator=generator)
-            a_mix = (eps * a_beta + (1 - eps) * a_pi).requires_grad_(True)
-            out = self.dual(torch.cat([sc, a_mix], -1)).sum()
-            (grad,) = torch.autograd.grad(out, a_mix, create_graph=True)
-            loss = loss + gp_weight * (torch.relu(grad.norm(dim=-1) - 1.0) ** 2).mean()
+        need_mix = (cfg.divergence == "kl" and cfg.dual_penalty > 0) or cfg.dual_gp > 0
+        if need_mix:  # actions interpolated between beta's and pi's
+            u = torch.rand(a_beta.shape[:-1] + (1,), generator=generator)
+            a_mix = (u * a_beta + (1 - u) * a_pi).requires_grad_(cfg.dual_gp > 0)
+            out = self.dual(torch.cat([sc, a_mix], -1))
+            if cfg.divergence == "kl" and cfg.dual_penalty > 0:  # keeps D's output on the scale of the target
+                loss = loss + cfg.dual_penalty * (torch.relu(out.abs() - 1.0) ** 2).mean()
+            if cfg.dual_gp > 0:
+                (grad,) = torch.autograd.grad(out.sum(), a_mix, create_graph=True)
+                loss = loss + cfg.dual_gp * (torch.relu(grad.norm(dim=-1) - 1.0) ** 2).mean()
         return loss, est.detach()
+
+    def update_dual(self, sc, a_beta, cfg, opt, generator=None, a_pi=None) -> torch.Tensor:
+        """``dual_iters`` steps of D; each draws a fresh policy sample unless ``a_pi`` is given. Returns D̂."""
+        div = None
+        for _ in range(cfg.dual_iters):
+            a_k = a_pi
+            if a_k is None:
+                with torch.no_grad():
+                    a_k = self.pi(sc, generator=generator)[0]
+            loss_d, div = self.dual_loss(sc, a_beta, a_k, cfg, generator)
+            opt.zero_grad(set_to_none=True)
+            loss_d.backward()
+            opt.step()
+        return div
+
+    def adapt_alpha(self, div: float, cfg, opt=None) -> None:
+        """Move alpha toward the target divergence (``alpha_optim``; ``opt`` is the Adam of the "adam" form)."""
+        if cfg.alpha_optim == "sgd":
+            with torch.no_grad():
+                self.alpha.add_(cfg.alpha_lr * (float(div) - cfg.target_divergence))
+            return
+        loss_alpha = self.alpha * (cfg.target_divergence - div)
+        opt.zero_grad(set_to_none=True)
+        loss_alpha.backward()
+        opt.step()
+        with torch.no_grad():
+            self.alpha.clamp_(0.0, cfg.alpha_max)
 
     def update_targets(self, tau: float) -> None:
         polyak_(self.vf_target, self.vf, tau)

@@ -1,0 +1,173 @@
+"""The BRAC-SAC backbone as SPEC §7 states it: the plain alpha step, the "kl" dual estimate with its
+output penalty (checked on a 1-D case with a known KL), fresh policy samples, bounded contexts."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from tcmrl.config import LEGACY_VALUES, TrainConfig, load_config, make_train_config
+from tcmrl.errors import ConfigError
+from tcmrl.nets import ContextEncoder
+from tcmrl.rl import ActorCritic
+
+
+def _ac(**kw):
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", **kw)
+    return ActorCritic(1, 1, 0, 16, 1, cfg.alpha_init), cfg
+
+
+def test_alpha_plain_step_by_hand_and_clip_where_used():
+    ac, cfg = _ac(alpha_init=10.0, alpha_max=100.0)
+    assert cfg.alpha_optim == "sgd" and cfg.alpha_lr == 1.0 and cfg.target_divergence == 0.05
+    ac.adapt_alpha(0.30, cfg)  # 10 + 1 * (0.30 - 0.05)
+    assert ac.alpha.item() == pytest.approx(10.25)
+    ac.adapt_alpha(0.0, cfg)  # 10.25 + (0 - 0.05)
+    assert ac.alpha.item() == pytest.approx(10.20)
+    # the stored value is not clipped; the value the policy loss uses is
+    with torch.no_grad():
+        ac.alpha.fill_(-3.0)
+    assert ac.alpha_used(cfg).item() == 0.0 and ac.alpha.item() == -3.0
+    with torch.no_grad():
+        ac.alpha.fill_(250.0)
+    assert ac.alpha_used(cfg).item() == 100.0
+    ac.adapt_alpha(0.05, cfg)  # at the target: no move
+    assert ac.alpha.item() == 250.0
+
+
+def test_alpha_adam_form_moves_about_lr_per_step():
+    ac, cfg = _ac(alpha_init=50.0, alpha_optim="adam", alpha_lr=1e-3)
+    from tcmrl.optim import Adam
+
+    opt = Adam([ac.alpha], cfg.alpha_lr)
+    for _ in range(10):
+        ac.adapt_alpha(0.5, cfg, opt)  # far above the target, yet alpha moves ~1e-3 a step
+    assert ac.alpha.item() == pytest.approx(50.0 + 10 * 1e-3, abs=2e-4)
+
+
+class _RatioCritic(nn.Module):
+    """A dual 'critic' on the last input column (the action) that outputs a known function."""
+
+    def __init__(self, fn):
+        super().__init__()
+        self.fn = fn
+
+    def forward(self, x):
+        return self.fn(x[..., -1:])
+
+
+def _gauss_logpdf(a, mu, sd):
+    return -0.5 * ((a - mu) / sd) ** 2 - math.log(sd) - 0.5 * math.log(2 * math.pi)
+
+
+# pi = N(0.3, 0.8), beta = N(0, 1): KL(pi || beta) = log(1/0.8) + (0.8^2 + 0.3^2) / 2 - 1/2
+MU_P, SD_P, MU_B, SD_B = 0.3, 0.8, 0.0, 1.0
+KL = math.log(SD_B / SD_P) + (SD_P ** 2 + (MU_P - MU_B) ** 2) / (2 * SD_B ** 2) - 0.5
+
+
+def _samples(n=400_000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    a_pi = MU_P + SD_P * torch.randn(n, 1, generator=g, dtype=torch.float64)
+    a_b = MU_B + SD_B * torch.randn(n, 1, generator=g, dtype=torch.float64)
+    return torch.zeros(n, 1, dtype=torch.float64), a_b, a_pi
+
+
+@pytest.mark.parametrize("form", ["kl", "kl-exp"])
+def test_dual_estimate_is_the_kl_at_the_optimal_critic(form):
+    """At its optimum the estimate equals KL(pi || beta): softplus D = pi / beta ("kl"), D = 1 + log pi/beta."""
+    log_ratio = lambda a: _gauss_logpdf(a, MU_P, SD_P) - _gauss_logpdf(a, MU_B, SD_B)  # noqa: E731
+    if form == "kl":  # softplus^-1(r) = log(expm1(r))
+        fn = lambda a: torch.log(torch.expm1(log_ratio(a).exp()))  # noqa: E731
+    else:
+        fn = lambda a: 1.0 + log_ratio(a)  # noqa: E731
+    ac = ActorCritic(1, 1, 0, 8, 1).double()
+    ac.dual = _RatioCritic(fn)
+    sc, a_b, a_pi = _samples()
+    est = ac.dual_estimate(sc, a_b, a_pi, form).item()
+    assert est == pytest.approx(KL, abs=0.01)  # Monte Carlo error ~2e-3 at 4e5 samples
+    # any other critic gives less (a lower bound): here the optimum shifted
+    ac.dual = _RatioCritic(lambda a: fn(a) + 0.3)
+    assert ac.dual_estimate(sc, a_b, a_pi, form).item() < est
+
+
+def test_dual_training_reaches_the_kl_and_penalty_by_hand():
+    torch.manual_seed(0)
+    ac = ActorCritic(1, 1, 0, 32, 2).double()
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", dual_penalty=0.0)
+    opt = torch.optim.Adam(ac.dual.parameters(), 3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(600):
+        sc, a_b, a_pi = _samples(2048, seed=int(torch.randint(1 << 30, (1,), generator=g)))
+        loss, _ = ac.dual_loss(sc, a_b, a_pi, cfg, g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    sc, a_b, a_pi = _samples(200_000, seed=7)
+    assert ac.dual_estimate(sc, a_b, a_pi, "kl").item() == pytest.approx(KL, abs=0.02)
+    # the output penalty: D = 3 everywhere -> 5 * (3 - 1)^2 = 20 on top of -D̂
+    ac.dual = _RatioCritic(lambda a: torch.full_like(a, 3.0))
+    pen = make_train_config("cheetah-vel", "tcmrl", preset="tiny")
+    loss, est = ac.dual_loss(*_samples(64), pen, g)
+    assert pen.dual_penalty == 5.0
+    assert (loss + est).item() == pytest.approx(20.0)
+
+
+def test_fresh_policy_sample_for_each_dual_step(monkeypatch):
+    ac, cfg = _ac(dual_iters=3)
+    calls = []
+    orig = ac.pi
+    monkeypatch.setattr(ac, "pi", lambda *a, **k: calls.append(1) or orig(*a, **k))
+    sc, a = torch.randn(32, 1), torch.rand(32, 1) * 2 - 1
+    ac.update_dual(sc, a, cfg, torch.optim.Adam(ac.dual.parameters(), 1e-4))
+    assert len(calls) == 3
+    calls.clear()
+    ac.update_dual(sc, a, cfg, torch.optim.Adam(ac.dual.parameters(), 1e-4), a_pi=torch.zeros(32, 1))
+    assert not calls  # the shared-sample form (sessions 1-3) draws none
+
+
+def test_encoder_output_bounded_and_sizes_configurable():
+    cfg = make_train_config("point-robot", "tcmrl", enc_hidden=200, enc_layers=3)
+    enc = ContextEncoder.from_config(cfg, 2, 2)
+    lin = [m for m in enc.net if isinstance(m, nn.Linear)]
+    assert [m.out_features for m in lin] == [200, 200, 200, cfg.latent]
+    x = [torch.randn(50, d) * 100 for d in (2, 2, 1, 2)]
+    assert enc(*x).abs().max() <= 1.0
+    enc_lin = ContextEncoder.from_config(make_train_config("point-robot", "tcmrl", enc_out="linear"), 2, 2)
+    assert len([m for m in enc_lin.net if isinstance(m, nn.Linear)]) == cfg.n_hidden + 1  # 0 = follow the RL nets
+    assert enc_lin(*x).abs().max() > 1.0
+    with pytest.raises(ConfigError, match="enc_out"):
+        make_train_config("point-robot", "tcmrl", enc_out="relu")
+
+
+def test_defaults_per_method_and_legacy_configs(tmp_path):
+    focal = make_train_config("point-robot", "focal")
+    tc = make_train_config("point-robot", "tcmrl")
+    assert (focal.dm_form, focal.w_dm) == ("code", 10.0) and (tc.dm_form, tc.dm_agg, tc.w_dm) == ("paper", "separate", 1.0)
+    assert make_train_config("point-robot", "focal", w_dm=2.0).w_dm == 2.0  # overrides win
+    # a config.json saved before these fields existed keeps the behaviour it was trained with
+    raw = json.loads(TrainConfig().to_json())
+    for k in LEGACY_VALUES:
+        raw.pop(k)
+    raw["alpha_lr"] = 1e-3
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(raw))
+    old = load_config(str(path))
+    assert (old.alpha_optim, old.divergence, old.enc_out, old.dm_agg, old.dual_fresh_samples) == (
+        "adam", "kl-exp", "linear", "pooled", False)
+    assert np.isclose(old.alpha_lr, 1e-3)
+
+
+def test_brac_step_logs_divergence_and_alpha_moves_by_the_rule(tmp_path):
+    from tcmrl.data import collect
+    from tcmrl.train import Trainer
+
+    data = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d"), progress=False)
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, steps=3, alpha_init=50.0)
+    tr = Trainer(cfg, str(tmp_path / "r"))
+    a0 = tr.ac.alpha.item()
+    logs = tr.train_step()
+    assert {"divergence", "divergence_pi", "alpha"} <= set(logs)
+    assert logs["alpha"] == pytest.approx(a0 + logs["divergence_pi"] - 0.05, rel=1e-5)
