@@ -13,6 +13,7 @@ ALL = list(FAMILIES)
 MUJOCO = ["cheetah-vel", "hopper-rand-params", "walker-rand-params", "ant-goal", "humanoid-dir"]
 EXPECTED = {  # SPEC §1 (humanoid: Gymnasium v5 observation, 348 instead of rlkit's 376)
     "point-robot": (2, 2, 20, 100, 80), "sparse-point-robot": (2, 2, 20, 100, 80),
+    "sparse-point-robot-pearl": (2, 2, 20, 100, 80),
     "point-robot-wind": (2, 2, 25, 50, 40), "cheetah-vel": (20, 6, 200, 100, 80),
     "hopper-rand-params": (11, 3, 200, 40, 30), "walker-rand-params": (17, 6, 200, 40, 30),
     "ant-goal": (29, 8, 200, 40, 30), "humanoid-dir": (348, 17, 200, 40, 30),
@@ -104,8 +105,14 @@ def test_point_robot_reward_and_dynamics():
     assert out[-1][3] is True and not any(o[3] for o in out[:-1])  # truncated exactly at H = 20
 
 
-def test_sparse_point_robot_reward():
-    fam = get_family("sparse-point-robot")
+@pytest.mark.parametrize("name,inside", [("sparse-point-robot", lambda d: 1 - d / 0.2),
+                                         ("sparse-point-robot-pearl", lambda d: 1 - d)])
+def test_sparse_point_robot_reward(name, inside):
+    from tcmrl.envs import paper_family
+
+    fam = get_family(name)
+    assert paper_family(name) == "sparse-point-robot"
+    assert fam.task_params(3)["goal"].tolist() == get_family("sparse-point-robot").task_params(3)["goal"].tolist()
     goal = fam.task_params(3)["goal"]
     env = fam.make_env(3)
     env.reset(seed=0)
@@ -114,7 +121,7 @@ def test_sparse_point_robot_reward():
     for _ in range(12):
         obs, r, _, _, info = env.step(goal)
         d = np.linalg.norm(obs - goal)
-        assert r == pytest.approx(1 - d / 0.2 if d <= 0.2 else 0.0, abs=1e-6)
+        assert r == pytest.approx(inside(d) if d <= 0.2 else 0.0, abs=1e-6)
         assert info["dense_reward"] == pytest.approx(-d, abs=1e-6)
         seen_inside |= r > 0
     assert seen_inside
@@ -143,7 +150,7 @@ def test_task_switching_changes_reward():
     assert r1 == pytest.approx(-0.9) and r2 == pytest.approx(-np.sqrt(1 + 0.01))
 
 
-@pytest.mark.parametrize("name", ["point-robot", "sparse-point-robot", "point-robot-wind"])
+@pytest.mark.parametrize("name", ["point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind"])
 def test_point_vector_env_matches_single_envs(name):
     fam = get_family(name)
     ids = fam.test_tasks[:5]
@@ -165,7 +172,7 @@ def test_point_vector_env_matches_single_envs(name):
             np.testing.assert_array_equal(vo, np.zeros_like(vo))  # auto-reset to the start
         else:
             np.testing.assert_allclose(vo, last, atol=1e-6)
-        if name == "sparse-point-robot":
+        if name.startswith("sparse"):
             np.testing.assert_allclose(vinfo["dense_reward"], [o[4]["dense_reward"] for o in outs])
 
 

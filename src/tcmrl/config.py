@@ -111,6 +111,7 @@ class TrainConfig:
 FAMILY_DEFAULTS: dict[str, dict] = {
     "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=16, steps=50_000),
     "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
+    "sparse-point-robot-pearl": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
     "point-robot-wind": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
     "cheetah-vel": dict(alpha_init=50.0, alpha_max=2000.0, K=32, steps=40_000),
     "hopper-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=64, steps=100_000),

@@ -19,6 +19,7 @@ import numpy as np
 from tcmrl.analysis.contexts import context_metrics, plot_tsne
 from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
 from tcmrl.errors import ConfigError
+from tcmrl.envs import paper_family
 from tcmrl.paper import table2_returns, table3_ablations, table4_subtrajectory_length, table9_dataset_returns
 
 PAPER_METHOD = {"tcmrl": "TCMRL", "focal": "FOCAL"}
@@ -212,8 +213,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     for (family, method), rs in sorted(main.items()):
         ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
         rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
-        p_ood = paper.get((family, "ood", PAPER_METHOD.get(method, method)))
-        p_id = paper.get((family, "id", PAPER_METHOD.get(method, method)))
+        p_ood = paper.get((paper_family(family), "ood", PAPER_METHOD.get(method, method)))
+        p_id = paper.get((paper_family(family), "id", PAPER_METHOD.get(method, method)))
         steps = sorted({r["res"]["step"] for r in rs})
         off = "n/a"
         if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
@@ -246,7 +247,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
             ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
             id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
-            p_ood, p_id = (paper_cells.get((family, t, v)) for t in ("ood", "id"))
+            p_ood, p_id = (paper_cells.get((paper_family(family), t, v)) for t in ("ood", "id"))
             md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
             rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
         md += _difference_notes(groups)
@@ -297,7 +298,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         seen.add(d)
         ds = load(d, verify=False)
         md.append(f"| {ds.family} | {os.path.basename(d)} ({ds.profile}) | {ds.returns().mean():.2f} | "
-                  f"{t9.get(ds.family, 'n/a')} |")
+                  f"{t9.get(paper_family(ds.family), 'n/a')} |")
 
     # Figures
     md += ["", "## Figures", ""]

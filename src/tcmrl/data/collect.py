@@ -26,7 +26,7 @@ from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
 from tcmrl.rollout import run_episodes, vector_step
 
-POINT_FAMILIES = ("point-robot", "sparse-point-robot", "point-robot-wind")
+POINT_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind")
 
 
 @dataclass

@@ -9,6 +9,7 @@ import numpy as np
 
 from tcmrl.data.storage import Dataset
 from tcmrl.errors import DataError
+from tcmrl.envs import paper_family
 from tcmrl.paper import table9_dataset_returns
 
 
@@ -26,7 +27,7 @@ def summary(ds: Dataset) -> dict:
         "avg_return": {"all": float(ret.mean()), "train": float(ret[~is_test_traj].mean()),
                        "test": float(ret[is_test_traj].mean())},
         "avg_return_per_checkpoint": per_ckpt,
-        "paper_table9_avg_return": table9_dataset_returns().get(ds.family),
+        "paper_table9_avg_return": table9_dataset_returns().get(paper_family(ds.family)),
         "behaviour": {k: ds.config.get(k) for k in ("mode", "total_steps", "hidden", "n_hidden", "n_traj")},
         "profile_note": ds.config.get("note", ""),
         "package_version": ds.meta.get("package_version"), "created": ds.meta.get("created"),

@@ -70,6 +70,10 @@ FAMILIES: dict[str, FamilySpec] = {s.name: s for s in [
                point.sample_semicircle_goals, _angle, has_dense_reward=True,
                make_vector=_point_vector("sparse", 20),
                description="goal on the unit semicircle; reward 1 - d/0.2 within d <= 0.2"),
+    FamilySpec("sparse-point-robot-pearl", "tcmrl/SparsePointRobotPearl-v0", 2, 2, 20, 100, 80,
+               point.sample_semicircle_goals, _angle, has_dense_reward=True,
+               make_vector=_point_vector("sparse-pearl", 20), paper_name="sparse-point-robot",
+               description="Sparse-Point-Robot with PEARL's reward 1 - d within d <= 0.2 (a variant)"),
     FamilySpec("point-robot-wind", "tcmrl/PointRobotWind-v0", 2, 2, 25, 50, 40,
                point.sample_winds, _scalar("wind"), make_vector=_point_vector("wind", 25),
                description="wind w ~ U(-0.05, 0.05)^2, goal (1, 0)"),
@@ -91,6 +95,7 @@ FAMILIES: dict[str, FamilySpec] = {s.name: s for s in [
 _ENTRY = {
     "point-robot": ("tcmrl.envs.point:PointRobotEnv", {"variant": "dense"}),
     "sparse-point-robot": ("tcmrl.envs.point:PointRobotEnv", {"variant": "sparse"}),
+    "sparse-point-robot-pearl": ("tcmrl.envs.point:PointRobotEnv", {"variant": "sparse-pearl"}),
     "point-robot-wind": ("tcmrl.envs.point:PointRobotEnv", {"variant": "wind"}),
     "cheetah-vel": ("tcmrl.envs.mujoco_tasks:CheetahVelEnv", {}),
     "hopper-rand-params": ("tcmrl.envs.mujoco_tasks:HopperRandParamsEnv", {}),
@@ -108,6 +113,12 @@ def family_names() -> list[str]:
     return list(FAMILIES)
 
 
+def paper_family(name: str) -> str:
+    """The paper's family whose rows a family reproduces (a reward variant shares its base family's rows)."""
+    spec = FAMILIES.get(name)
+    return (spec.paper_name or name) if spec is not None else name
+
+
 def get_family(name: str, seed: int = 0, split: str = "random") -> Family:
     """The family ``name`` with tasks and split drawn from ``seed`` (see ``Family``)."""
     if name not in FAMILIES:
@@ -116,4 +127,4 @@ def get_family(name: str, seed: int = 0, split: str = "random") -> Family:
 
 
 __all__ = ["FAMILIES", "Family", "FamilySpec", "TaskParams", "check_action", "family_names",
-           "get_family", "validate_params"]
+           "get_family", "paper_family", "validate_params"]

@@ -68,6 +68,7 @@ class FamilySpec:
     has_dense_reward: bool = False  # sparse family: critic trains on info["dense_reward"]
     make_vector: Callable[[list[TaskParams]], gym.vector.VectorEnv] | None = None
     description: str = ""
+    paper_name: str = ""  # the paper's family this one reports against ("" = its own name): reward variants
     defaults_note: str = field(default="", compare=False)
 
 

@@ -15,8 +15,12 @@ from tcmrl.envs.base import check_action, validate_params
 STEP_SCALE = 0.1
 GOAL_RADIUS = 0.2  # sparse family: reward only within this distance of the goal
 WIND_GOAL = np.array([1.0, 0.0])
-VARIANTS = ("dense", "sparse", "wind")
-PARAM_SHAPES = {"dense": {"goal": (2,)}, "sparse": {"goal": (2,)}, "wind": {"wind": (2,)}}
+# "sparse": 1 - d/0.2 within the radius (FOCAL/IDAQ code, SPEC default); "sparse-pearl": 1 - d within it
+# (PEARL's code, which made the paper's data: SPEC §7; Table 9's 7.24 looks like this one).
+VARIANTS = ("dense", "sparse", "sparse-pearl", "wind")
+SPARSE = ("sparse", "sparse-pearl")
+PARAM_SHAPES = {"dense": {"goal": (2,)}, "sparse": {"goal": (2,)}, "sparse-pearl": {"goal": (2,)},
+                "wind": {"wind": (2,)}}
 
 
 def point_dynamics(pos: np.ndarray, action: np.ndarray, wind: np.ndarray) -> np.ndarray:
@@ -27,9 +31,11 @@ def dense_reward(pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
     return -np.linalg.norm(pos - goal, axis=-1)
 
 
-def sparse_reward(pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
+def sparse_reward(pos: np.ndarray, goal: np.ndarray, form: str = "sparse") -> np.ndarray:
+    """Zero outside ``GOAL_RADIUS``; inside it 1 - d/0.2 (``form="sparse"``) or 1 - d ("sparse-pearl")."""
     d = np.linalg.norm(pos - goal, axis=-1)
-    return np.where(d <= GOAL_RADIUS, 1.0 - d / GOAL_RADIUS, 0.0)
+    inside = 1.0 - d / GOAL_RADIUS if form == "sparse" else 1.0 - d
+    return np.where(d <= GOAL_RADIUS, inside, 0.0)
 
 
 def _goal_wind(variant: str, params: list[dict]) -> tuple[np.ndarray, np.ndarray]:
@@ -42,12 +48,12 @@ def _goal_wind(variant: str, params: list[dict]) -> tuple[np.ndarray, np.ndarray
 def _step_batch(variant, pos, action, goal, wind):
     new = point_dynamics(pos, action, wind)
     dense = dense_reward(new, goal)
-    reward = sparse_reward(new, goal) if variant == "sparse" else dense
+    reward = sparse_reward(new, goal, variant) if variant in SPARSE else dense
     return new, reward, dense
 
 
 class PointRobotEnv(gym.Env):
-    """One point-robot task. ``variant``: 'dense' (Point-Robot), 'sparse' or 'wind'.
+    """One point-robot task. ``variant``: 'dense' (Point-Robot), 'sparse', 'sparse-pearl' or 'wind'.
 
     The sparse variant returns the sparse reward and puts the dense one in ``info['dense_reward']``
     (the critic trains on the dense reward, context and reported returns use the sparse one).
@@ -85,7 +91,7 @@ class PointRobotEnv(gym.Env):
         self._pos, r, dense = _step_batch(self.variant, self._pos[None], a[None], self._goal[None],
                                           self._wind[None])
         self._pos = self._pos[0]
-        info = {"dense_reward": float(dense[0])} if self.variant == "sparse" else {}
+        info = {"dense_reward": float(dense[0])} if self.variant in SPARSE else {}
         return self._pos.astype(np.float32), float(r[0]), False, False, info
 
 
@@ -129,7 +135,7 @@ class PointRobotVectorEnv(gym.vector.VectorEnv):
         terminated = np.zeros(self.num_envs, dtype=bool)
         obs = self._pos.astype(np.float32)
         info: dict = {}
-        if self.variant == "sparse":
+        if self.variant in SPARSE:
             info["dense_reward"] = dense
         if truncated.any():
             final = np.empty(self.num_envs, dtype=object)
