@@ -145,7 +145,8 @@ def test_encoder_output_bounded_and_sizes_configurable():
 def test_defaults_per_method_and_legacy_configs(tmp_path):
     focal = make_train_config("point-robot", "focal")
     tc = make_train_config("point-robot", "tcmrl")
-    assert (focal.dm_form, focal.w_dm) == ("code", 10.0) and (tc.dm_form, tc.dm_agg, tc.w_dm) == ("paper", "separate", 1.0)
+    assert (focal.dm_form, focal.w_dm) == ("code", 10.0)
+    assert (tc.dm_form, tc.dm_agg, tc.w_dm) == ("paper", "separate", 1.0)
     assert make_train_config("point-robot", "focal", w_dm=2.0).w_dm == 2.0  # overrides win
     # a config.json saved before these fields existed keeps the behaviour it was trained with
     raw = json.loads(TrainConfig().to_json())

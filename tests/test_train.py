@@ -79,7 +79,8 @@ def test_ablation_switches_remove_losses(data_file, tmp_path):
 needs_bf16 = pytest.mark.skipif(not bf16_matmul_supported(), reason="no bf16 matmul units on this CPU")
 
 
-@pytest.mark.parametrize("precision,brac", [("ieee", False), ("ieee", True), pytest.param("bf16", False, marks=needs_bf16)])
+@pytest.mark.parametrize("precision,brac", [("ieee", False), ("ieee", True),
+                                            pytest.param("bf16", False, marks=needs_bf16)])
 def test_resume_gives_identical_results(data_file, tmp_path, precision, brac):
     # brac=True: the dual critic, its fresh policy samples, its penalty's mixing draws and alpha resume too
     cfg = lambda steps: _cfg(data_file, steps=steps, checkpoint_every=20, matmul_precision=precision,  # noqa: E731

@@ -18,8 +18,8 @@ import numpy as np
 
 from tcmrl.analysis.contexts import context_metrics, plot_tsne
 from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
-from tcmrl.errors import ConfigError
 from tcmrl.envs import paper_family
+from tcmrl.errors import ConfigError
 from tcmrl.paper import table2_returns, table3_ablations, table4_subtrajectory_length, table9_dataset_returns
 
 PAPER_METHOD = {"tcmrl": "TCMRL", "focal": "FOCAL"}

@@ -8,8 +8,8 @@ import os
 import numpy as np
 
 from tcmrl.data.storage import Dataset
-from tcmrl.errors import DataError
 from tcmrl.envs import paper_family
+from tcmrl.errors import DataError
 from tcmrl.paper import table9_dataset_returns
 
 
