@@ -81,6 +81,18 @@ def _write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def _context_spread(c_seq: torch.Tensor) -> dict[str, float]:
+    """Mean Euclidean distance of same-task and of different-task sequence contexts in the batch (B, J, z):
+    a cheap watch on collapse (both near 0) or on contexts that ignore the task (equal)."""
+    B, J, z = c_seq.shape
+    d = torch.cdist(c_seq.reshape(B * J, z), c_seq.reshape(B * J, z))
+    same = torch.arange(B).repeat_interleave(J)
+    same = same[:, None] == same[None, :]
+    off = ~torch.eye(B * J, dtype=torch.bool)
+    intra = d[same & off].mean().item() if J > 1 else float("nan")
+    return {"ctx_dist_intra": intra, "ctx_dist_inter": d[~same].mean().item() if B > 1 else float("nan")}
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None):
         self.cfg, self.run_dir = cfg, run_dir
@@ -160,6 +172,7 @@ class Trainer:
         c_seq = ContextEncoder.aggregate(c_t, mask, 2)
         c_task = ContextEncoder.aggregate(c_t, mask, (1, 2))
         method_loss, logs = self.method.loss(ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng, self.gen))
+        logs.update(_context_spread(c_seq.detach()))
         # The method's losses and the RL losses train disjoint parameters, so backpropagating the method's
         # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
         # before the RL graph is built (lower peak memory).
