@@ -244,3 +244,89 @@ def test_windows_mask_short_trajectories(tmp_path):
     np.testing.assert_array_equal(w["mask"].sum(-1)[:, 0].numpy(), data.lengths[:, 0])
     tr = data.sample_transitions(np.arange(data.n_tasks), 64, g)
     assert torch.all(tr["obs"].abs().sum(-1) > 0)  # never the zero padding
+
+
+# -- scaling out: shards, Ray, bounded rollouts ---------------------------------------------------
+
+SHARDED = dict(TINY, tasks_per_chunk=25)
+
+
+def _same_content(a_path, b_path):
+    """Equal arrays and equal checksum attributes, field by field (the files' creation times differ)."""
+    with h5py.File(a_path, "r") as a, h5py.File(b_path, "r") as b:
+        names = []
+        a.visit(names.append)
+        assert sorted(names) == sorted(_names(b))
+        for k in names:
+            if isinstance(a[k], h5py.Dataset):
+                np.testing.assert_array_equal(a[k][()], b[k][()], err_msg=k)
+                assert a[k].attrs["sha256"] == b[k].attrs["sha256"], k
+        assert a.attrs["config"] == b.attrs["config"]
+
+
+def _names(f):
+    out = []
+    f.visit(out.append)
+    return out
+
+
+@pytest.fixture(scope="module")
+def unsharded(tmp_path_factory):
+    return collect("point-robot", "quick", out_dir=str(tmp_path_factory.mktemp("u")), progress=False, **SHARDED)
+
+
+def test_shards_in_separate_processes_merge_to_the_unsharded_dataset(tmp_path, unsharded):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    sets = [x for k, v in SHARDED.items() for x in ("--set", f"{k}={v}")]
+    cmd = [sys.executable, "-m", "tcmrl.cli", "collect", "--family", "point-robot", "--profile", "quick", "--quiet",
+           "--out", str(tmp_path), *sets]
+    procs = [subprocess.Popen([*cmd, "--shard", f"{i}/2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+        assert "--merge" in out
+    parts = tmp_path / ".point-robot-quick.parts"
+    assert sorted(f.name for f in parts.glob("chunk*.h5")) == [f"chunk{k:03d}.h5" for k in range(4)]
+    assert not (tmp_path / "point-robot-quick.h5").exists()  # shards never merge
+    r = subprocess.run([*cmd, "--merge"], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    _same_content(unsharded, str(tmp_path / "point-robot-quick.h5"))
+    assert not parts.exists()
+
+
+def test_merge_refuses_missing_shards_and_bad_shard_specs(tmp_path):
+    from tcmrl.data import merge_shards
+
+    collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, shard=(1, 4), **SHARDED)
+    with pytest.raises(DataError, match=r"chunks \[0, 2, 3\] are not finished"):
+        merge_shards("point-robot", "quick", out_dir=str(tmp_path), **SHARDED)
+    with pytest.raises(ConfigError, match="shard"):
+        collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, shard=(4, 4), **SHARDED)
+    with pytest.raises(ConfigError, match="different config"):  # a shard of another config may not mix in
+        collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, shard=(0, 4), **{**SHARDED, "seed": 5})
+
+
+def test_ray_backend_on_a_local_instance_gives_the_same_dataset(tmp_path, unsharded):
+    ray = pytest.importorskip("ray")
+    try:
+        path = collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, backend="ray", workers=2,
+                       **SHARDED)
+    finally:
+        ray.shutdown()
+    _same_content(unsharded, path)
+
+
+def test_rollout_blocks_bound_the_envs_and_keep_every_trajectory(tmp_path):
+    kw = dict(total_steps=120, random_steps=60, update_after=40, checkpoint_every=40, keep_from=80, keep_to=120,
+              n_traj=3, hidden=16, batch_size=4)
+    whole = load(collect("cheetah-vel", "quick", out_dir=str(tmp_path / "a"), progress=False, rollout_envs=0, **kw))
+    blocks = load(collect("cheetah-vel", "quick", out_dir=str(tmp_path / "b"), progress=False, rollout_envs=70, **kw))
+    for ds in (whole, blocks):  # 100 tasks x 3 trajectories x 2 kept checkpoints, in (checkpoint, repeat, task) order
+        assert ds.n_trajectories == 600
+        np.testing.assert_array_equal(ds.trajectories["task_id"], np.tile(np.arange(100), 6))
+        np.testing.assert_array_equal(ds.trajectories["checkpoint_id"], np.repeat([80, 120], 300))
+    # the same behaviour policy, other rollout seeds per block: same states at t = 0, other actions
+    np.testing.assert_allclose(whole.trajectories["observations"][:, 0].std(0),
+                               blocks.trajectories["observations"][:, 0].std(0), rtol=0.5)
+    assert not np.array_equal(whole.trajectories["actions"], blocks.trajectories["actions"])

@@ -8,7 +8,7 @@ import sys
 import time
 
 from tcmrl.config import MATMUL_PRECISIONS
-from tcmrl.errors import TcmrlError
+from tcmrl.errors import ConfigError, TcmrlError
 
 
 def _measure_steps_per_s(fam, vector: bool, seconds: float = 0.5) -> float:
@@ -74,12 +74,27 @@ def _parse_overrides(items: list[str] | None) -> dict:
 
 
 def cmd_collect(args) -> int:
-    from tcmrl.data import collect, load
+    from tcmrl.data import collect, load, merge_shards
     from tcmrl.data.info import format_summary, summary
 
     t0 = time.time()
-    path = collect(args.family, args.profile, out_dir=args.out, progress=not args.quiet,
-                   **_parse_overrides(args.set))
+    over = _parse_overrides(args.set)
+    if args.merge:
+        path = merge_shards(args.family, args.profile, out_dir=args.out, **over)
+    else:
+        shard = None
+        if args.shard:
+            try:
+                i, n = (int(x) for x in args.shard.split("/"))
+            except ValueError:
+                raise ConfigError(f"--shard must be i/n (e.g. 0/4), got {args.shard!r}") from None
+            shard = (i, n)
+        path = collect(args.family, args.profile, out_dir=args.out, progress=not args.quiet, shard=shard,
+                       backend=args.backend, workers=args.workers, **over)
+        if path is None:
+            print(f"shard {args.shard} of {args.family} finished ({time.time() - t0:.1f} s); when every shard "
+                  f"has, write the dataset with: tcmrl collect --family {args.family} --out {args.out} --merge")
+            return 0
     print(format_summary(summary(load(path))))
     print(f"wrote {path} ({time.time() - t0:.1f} s in this call)")
     return 0
@@ -217,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", default="datasets", help="output directory (default: datasets)")
     c.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a CollectConfig field")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--shard", metavar="I/N", help="only the chunks k with k %% N == I, no merge (one process or "
+                   "machine per shard; chunks are --set tasks_per_chunk=... tasks)")
+    c.add_argument("--merge", action="store_true", help="write the dataset from finished shards")
+    c.add_argument("--backend", default="local", help="local | ray (one Ray task per chunk, then merge; "
+                   "RAY_ADDRESS joins a cluster, which needs a shared file system for --out)")
+    c.add_argument("--workers", type=int, default=0, help="CPUs of a new local Ray instance (0 = all)")
     c.set_defaults(func=cmd_collect)
 
     d = sub.add_parser("data", help="inspect or export a dataset file")

@@ -101,13 +101,9 @@ def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str 
             with ProcessPoolExecutor(max_workers=n) as ex:
                 runs = list(ex.map(run_trial, ts))
     elif backend == "ray":
-        try:
-            import ray
-        except ImportError:
-            raise ConfigError("--backend ray needs Ray: pip install 'tcmrl[ray]'") from None
-        if not ray.is_initialized():
-            ray.init(address=os.environ.get("RAY_ADDRESS"), num_cpus=workers or None, include_dashboard=False,
-                     ignore_reinit_error=True, log_to_driver=False)
+        from tcmrl.parallel import init_ray
+
+        ray = init_ray(workers)
         remote = ray.remote(num_cpus=1)(run_trial)
         runs = ray.get([remote.remote(t) for t in ts])
     else:

@@ -5,6 +5,16 @@ stochastic rollouts of every kept checkpoint in every task (training AND test ta
 chunks of tasks trained together; each finished chunk is a part file, and inside a chunk the full
 learner state is checkpointed, so a killed collection resumes where it stopped and never rewrites
 a finished file. Profiles are listed in ``PROFILES`` (the one place to read or change them).
+
+Memory is bounded: the rollouts of each kept checkpoint are written to a part file as soon as they
+are made (``rollout_envs`` envs at a time), never held in memory or in the learner state, and the
+final file is written one part and one field at a time (``storage.save_streamed``).
+
+Scaling out: chunks are independent, so ``shard=(i, n)`` runs only the chunks k with k % n == i (a
+separate process, or machine with a shared file system, per shard) and leaves their part files;
+``merge=True`` (the default, and ``tcmrl collect --merge``) writes the dataset once every chunk is
+there. ``backend="ray"`` runs one Ray task per chunk and merges. The merged file is identical in
+content (arrays and checksums) to a single-process run with the same config and seed.
 """
 
 from __future__ import annotations
@@ -13,7 +23,7 @@ import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -50,7 +60,8 @@ class CollectConfig:
     lr: float = 3e-4
     gamma: float = 0.99
     tau: float = 0.005
-    tasks_per_chunk: int = 0  # tasks trained together; 0 = all tasks in one chunk
+    tasks_per_chunk: int = 0  # tasks trained together; 0 = all tasks in one chunk (the unit of sharding)
+    rollout_envs: int = 0  # envs stepped at once for a checkpoint's rollouts (bounds memory); 0 = all
     state_every: int = 0  # learner-state checkpoint interval for resume (0 = every checkpoint)
     family_seed: int = 0  # seeds the tasks and the split (tcmrl.envs.get_family)
     split: str = "random"
@@ -70,6 +81,8 @@ class CollectConfig:
                               f"within 'total_steps' (got {self.keep_from}..{self.keep_to})")
         if self.n_traj < 1 or self.batch_size < 1:
             raise ConfigError("collect config: 'n_traj' and 'batch_size' must be >= 1")
+        if self.rollout_envs < 0 or self.tasks_per_chunk < 0:
+            raise ConfigError("collect config: 'rollout_envs' and 'tasks_per_chunk' must be >= 0")
 
 
 _POINT_PAPER = dict(mode="per-task", total_steps=5000, random_steps=2000, update_after=1000,
@@ -82,18 +95,19 @@ _POINT_QUICK = dict(mode="per-task", total_steps=1500, random_steps=300, update_
                     batch_size=64, lr=1e-3, tasks_per_chunk=0, note="tiny: tests and the quickstart")
 _MUJOCO_PAPER = dict(mode="per-task", total_steps=1_000_000, random_steps=50_000, update_after=10_000,
                      checkpoint_every=50_000, keep_from=100_000, keep_to=950_000, n_traj=50, hidden=256,
-                     n_hidden=2, batch_size=256, tasks_per_chunk=10, state_every=50_000,
+                     n_hidden=2, batch_size=256, tasks_per_chunk=10, state_every=50_000, rollout_envs=200,
                      note="reference schedule (1e6 steps, 5e4 random, checkpoints 1e5..9.5e5 every 5e4, 50 "
                           "trajectories each); behaviour nets 2x256 instead of 2x1024. Days on 2 CPU cores.")
 _MUJOCO_FAST = dict(mode="conditioned", total_steps=30_000, random_steps=2_000, update_after=1_000,
                     checkpoint_every=3_000, keep_from=3_000, keep_to=30_000, n_traj=10, hidden=256,
                     n_hidden=2, batch_size=10, updates_per_step=1, tasks_per_chunk=0, state_every=6_000,
+                    rollout_envs=200,
                     note="one task-conditioned SAC (input: obs + standardised task parameters) trained on "
                          "all tasks at once, 30k env steps per task; its 10 checkpoints (3k..30k) act as "
                          "behaviour policies, 10 stochastic trajectories each per task")
 _MUJOCO_QUICK = dict(mode="conditioned", total_steps=1_000, random_steps=400, update_after=200,
                      checkpoint_every=200, keep_from=600, keep_to=1000, n_traj=2, hidden=64, n_hidden=2,
-                     batch_size=8, tasks_per_chunk=0, note="tiny: tests only")
+                     batch_size=8, tasks_per_chunk=0, rollout_envs=200, note="tiny: tests only")
 
 PROFILES: dict[str, dict[str, dict]] = {
     **{f: {"paper": _POINT_PAPER, "quick": _POINT_QUICK, "fast": _POINT_PAPER} for f in POINT_FAMILIES},
@@ -140,7 +154,14 @@ class _Chunk:
     task_ids: list[int]
     part_path: str
     state_path: str
-    kept: dict = field(default_factory=dict)  # checkpoint env step -> rollout arrays
+
+    def rollout_path(self, ckpt: int, block: int) -> str:
+        """Part file of one rollout block of one kept checkpoint (sorted names = dataset order)."""
+        return self.part_path.replace(".h5", f"-ckpt{ckpt:09d}-b{block:04d}.h5")
+
+    def rollout_paths(self) -> list[str]:
+        d, stem = os.path.split(self.part_path.replace(".h5", "-ckpt"))
+        return sorted(os.path.join(d, f) for f in os.listdir(d) if f.startswith(stem) and f.endswith(".h5"))
 
 
 class Collector:
@@ -188,21 +209,38 @@ class Collector:
         else:
             self.agent.update(b["obs"], b["act"], b["rew"], b["next_obs"], b["term"])
 
-    def _rollouts(self, ckpt: int) -> dict:
-        """``n_traj`` stochastic trajectories per task of the current policy, all envs in one batch."""
-        venv = self.fam.make_vector_env(self.chunk.task_ids * self.cfg.n_traj)
-        seed = int(self.cfg.seed) * 7919 + ckpt * 13 + self.chunk.index
-        traj = run_episodes(venv, lambda o, t, tr: self.act(o), self.fam.horizon, seed=seed)
-        venv.close()
-        traj["task_id"] = np.tile(np.array(self.chunk.task_ids), self.cfg.n_traj)
-        traj["checkpoint_id"] = np.full(traj["lengths"].shape, ckpt)
-        return traj
+    def _rollouts(self, ckpt: int) -> None:
+        """``n_traj`` stochastic trajectories per task of the current policy, ``rollout_envs`` envs in one
+        batch, each block written to its part file at once (one block = all envs: as sessions 1-3)."""
+        envs = self.chunk.task_ids * self.cfg.n_traj  # env order (repeat, task), as the dataset rows
+        size = self.cfg.rollout_envs or len(envs)
+        for b, s0 in enumerate(range(0, len(envs), size)):
+            ids = envs[s0:s0 + size]
+            venv = self.fam.make_vector_env(ids)
+            seed = int(self.cfg.seed) * 7919 + ckpt * 13 + self.chunk.index + 104729 * b
+            traj = run_episodes(venv, lambda o, t, tr: self.act_on(o, s0), self.fam.horizon, seed=seed)
+            venv.close()
+            traj["task_id"] = np.array(ids)
+            traj["checkpoint_id"] = np.full(traj["lengths"].shape, ckpt)
+            if not self.fam.has_dense_reward:
+                traj.pop("dense_rewards")
+            _save_part(self.chunk.rollout_path(ckpt, b), traj)
+
+    def act_on(self, obs: np.ndarray, first_env: int) -> np.ndarray:
+        """Actions for a block of rollout envs starting at env ``first_env`` of the (repeat, task) order."""
+        n = self.n
+        if self.cond:
+            ids = (np.arange(first_env, first_env + obs.shape[0]) % n)
+            x = torch.cat([torch.as_tensor(obs, dtype=torch.float32), self.feats[ids]], -1)[None]
+            return self.agent.act(x)[0].numpy()
+        if first_env % n == 0 and obs.shape[0] % n == 0:  # whole repeats: the batched ensemble layout
+            return self.act(obs)
+        raise ValueError("per-task rollouts need 'rollout_envs' to be a multiple of the chunk's task count")
 
     # -- resume ------------------------------------------------------------------------------
     def save_state(self) -> None:
         st = {"step": self.step, "agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
               "buffer": self.buffer.state(), "gen": self.gen.get_state(),
-              "kept": {str(k): {f: torch.as_tensor(v) for f, v in tr.items()} for k, tr in self.chunk.kept.items()},
               "recent_returns": torch.tensor(self.recent_returns[-200:], dtype=torch.float64)}
         tmp = f"{self.chunk.state_path}.tmp-{os.getpid()}"
         torch.save(st, tmp)
@@ -219,10 +257,9 @@ class Collector:
             raise DataError(f"{self.chunk.state_path}: cannot resume from this state file ({e}); "
                             "delete it to restart this chunk") from None
         self.step = int(st["step"])
-        self.chunk.kept = {int(k): {f: v.numpy() for f, v in tr.items()} for k, tr in st["kept"].items()}
         self.recent_returns = st["recent_returns"].tolist()
 
-    def run(self) -> dict:
+    def run(self) -> None:
         cfg = self.cfg
         if os.path.exists(self.chunk.state_path):
             self.load_state()
@@ -255,16 +292,14 @@ class Collector:
                 if self.step % 100 == 0 and self.recent_returns:
                     self.progress.set_postfix(chunk=self.chunk.index, ret=f"{np.mean(self.recent_returns[-50:]):.2f}")
             if self.step % cfg.checkpoint_every == 0 and self.step in keep:
-                self.chunk.kept[self.step] = self._rollouts(self.step)
+                self._rollouts(self.step)
             if self.step % state_every == 0 and self.step < cfg.total_steps:
                 self.save_state()
         venv.close()
-        return self.chunk.kept
 
 
-def _concat_trajectories(parts: list[dict], has_dense: bool) -> dict[str, np.ndarray]:
-    fields = list(storage.TRAJ_FIELDS) + list(storage.INDEX_FIELDS) + (["dense_rewards"] if has_dense else [])
-    return {f: np.concatenate([p[f] for p in parts]) for f in fields}
+def _fields(has_dense: bool) -> list[str]:
+    return list(storage.TRAJ_FIELDS) + list(storage.INDEX_FIELDS) + (["dense_rewards"] if has_dense else [])
 
 
 def dataset_path(out_dir: str, family: str, profile: str) -> str:
@@ -272,8 +307,14 @@ def dataset_path(out_dir: str, family: str, profile: str) -> str:
 
 
 def collect(family: str, profile: str | None = None, out_dir: str = "datasets", progress: bool = True,
-            **overrides) -> str:
-    """Generate (or resume generating) the dataset of ``family`` at ``profile``; return its path."""
+            shard: tuple[int, int] | None = None, merge: bool = True, backend: str = "local", workers: int = 0,
+            **overrides) -> str | None:
+    """Generate (or resume generating) the dataset of ``family`` at ``profile``; return its path.
+
+    ``shard=(i, n)``: only the chunks k with k % n == i, and no merge (returns None). ``merge=False``:
+    leave the part files (returns None). ``backend="ray"``: one Ray task per unfinished chunk
+    (``workers`` CPUs on a new local instance, or the cluster at ``RAY_ADDRESS``), then merge.
+    """
     cfg = make_config(family, profile, **overrides)
     path = dataset_path(out_dir, family, cfg.profile)
     if os.path.exists(path):
@@ -281,11 +322,66 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
         if existing.config != json.loads(json.dumps(dataclasses.asdict(cfg))):
             raise ConfigError(f"{path}: exists with a different config; remove it or choose another --out")
         return path
+    if shard is not None:
+        i, n = shard
+        if not (isinstance(i, int) and isinstance(n, int) and n >= 1 and 0 <= i < n):
+            raise ConfigError(f"collect: shard must be i/n with 0 <= i < n, got {i}/{n}")
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     fam = get_family(family, seed=cfg.family_seed, split=cfg.split)
     parts_dir = os.path.join(out_dir, f".{family}-{cfg.profile}.parts")
     os.makedirs(parts_dir, exist_ok=True)
+    _claim_parts_dir(parts_dir, cfg)
+    chunks = _chunks(cfg, fam, parts_dir)
+    if backend == "ray":
+        out_dir = os.path.abspath(out_dir)  # Ray workers may start elsewhere; the file system must be shared
+        _run_ray(family, cfg, out_dir, [c for c in chunks if not os.path.exists(c.part_path)], overrides, workers)
+    elif backend != "local":
+        raise ConfigError(f"collect: unknown backend '{backend}' (local | ray)")
+    mine = chunks if shard is None else [c for c in chunks if c.index % shard[1] == shard[0]]
+    t0 = time.time()
+    todo = [c for c in mine if not os.path.exists(c.part_path)]
+    bar = tqdm(total=len(todo) and sum(len(c.task_ids) for c in todo) * cfg.total_steps, unit="env step",
+               desc=f"collect {family}/{cfg.profile}", disable=not progress, dynamic_ncols=True)
+    for c in todo:
+        bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
+        col = Collector(cfg, fam, c, task_features(fam), bar)
+        if col.step:
+            bar.update(col.step * len(c.task_ids))
+        col.run()
+        del col  # the learner and its replay buffer before the chunk's parts are joined
+        rollouts = c.rollout_paths()
+        _join_parts(c.part_path, rollouts, _fields(fam.has_dense_reward))
+        for p in rollouts:
+            os.remove(p)
+        if os.path.exists(c.state_path):
+            os.remove(c.state_path)
+    bar.close()
+    if shard is not None or not merge:
+        return None
+    return _merge(family, cfg, fam, chunks, parts_dir, path, time.time() - t0)
+
+
+def merge_shards(family: str, profile: str | None = None, out_dir: str = "datasets", **overrides) -> str:
+    """Write the dataset from finished shards (``tcmrl collect --merge``); refuses if a chunk is missing."""
+    cfg = make_config(family, profile, **overrides)
+    path = dataset_path(out_dir, family, cfg.profile)
+    if os.path.exists(path):
+        return collect(family, profile, out_dir, progress=False, **overrides)
+    fam = get_family(family, seed=cfg.family_seed, split=cfg.split)
+    parts_dir = os.path.join(out_dir, f".{family}-{cfg.profile}.parts")
+    if not os.path.isdir(parts_dir):
+        raise DataError(f"{parts_dir}: no shards to merge (run 'tcmrl collect --shard i/n' first)")
+    _claim_parts_dir(parts_dir, cfg)
+    chunks = _chunks(cfg, fam, parts_dir)
+    missing = [c.index for c in chunks if not os.path.exists(c.part_path)]
+    if missing:
+        raise DataError(f"{parts_dir}: chunks {missing} are not finished; run their shards first")
+    return _merge(family, cfg, fam, chunks, parts_dir, path, 0.0)
+
+
+def _claim_parts_dir(parts_dir: str, cfg: CollectConfig) -> None:
+    """The parts directory records its config; a different config may not mix its parts in."""
     cfg_path = os.path.join(parts_dir, "config.json")
     cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True, indent=1)
     if os.path.exists(cfg_path):
@@ -293,47 +389,54 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
             if fh.read() != cfg_json:
                 raise ConfigError(f"{cfg_path}: an unfinished collection with a different config is there; "
                                   f"remove {parts_dir} to start over")
-    else:
-        with open(cfg_path + ".tmp", "w") as fh:
-            fh.write(cfg_json)
-        os.replace(cfg_path + ".tmp", cfg_path)
+        return
+    tmp = f"{cfg_path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as fh:
+        fh.write(cfg_json)
+    os.replace(tmp, cfg_path)
 
+
+def _chunks(cfg: CollectConfig, fam, parts_dir: str) -> list[_Chunk]:
     all_ids = list(range(fam.n_tasks))
     size = cfg.tasks_per_chunk or fam.n_tasks
-    chunks = [_Chunk(k, all_ids[s:s + size], os.path.join(parts_dir, f"chunk{k:03d}.h5"),
-                     os.path.join(parts_dir, f"chunk{k:03d}.state.pt"))
-              for k, s in enumerate(range(0, fam.n_tasks, size))]
-    feats = task_features(fam)
+    return [_Chunk(k, all_ids[s:s + size], os.path.join(parts_dir, f"chunk{k:03d}.h5"),
+                   os.path.join(parts_dir, f"chunk{k:03d}.state.pt"))
+            for k, s in enumerate(range(0, fam.n_tasks, size))]
+
+
+def _merge(family, cfg, fam, chunks, parts_dir, path, wall_s) -> str:
     has_dense = fam.has_dense_reward
-    t0 = time.time()
-    todo = [c for c in chunks if not os.path.exists(c.part_path)]
-    bar = tqdm(total=len(todo) and sum(len(c.task_ids) for c in todo) * cfg.total_steps, unit="env step",
-               desc=f"collect {family}/{cfg.profile}", disable=not progress, dynamic_ncols=True)
-    for c in todo:
-        bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
-        col = Collector(cfg, fam, c, feats, bar)
-        if col.step:
-            bar.update(col.step * len(c.task_ids))
-        kept = col.run()
-        traj = _concat_trajectories([kept[k] for k in sorted(kept)], has_dense)
-        _save_part(c.part_path, traj)
-        if os.path.exists(c.state_path):
-            os.remove(c.state_path)
-    bar.close()
-    parts = [_load_part(c.part_path) for c in chunks]
-    traj = _concat_trajectories(parts, has_dense)
-    ds = storage.Dataset(
+    header = storage.Dataset(
         family=family, profile=cfg.profile, obs_dim=fam.obs_dim, act_dim=fam.act_dim, horizon=fam.horizon,
         task_params=fam.all_task_params(), is_test=np.isin(np.arange(fam.n_tasks), fam.test_tasks),
-        trajectories=traj, config=dataclasses.asdict(cfg), split=fam.split_dict(),
-        seeds={"family_seed": cfg.family_seed, "seed": cfg.seed},
-        meta={"wall_time_s_last_session": round(time.time() - t0, 1), "torch": torch.__version__})
-    storage.save(ds, path)
+        trajectories={f: np.zeros(0) for f in _fields(has_dense)}, config=dataclasses.asdict(cfg),
+        split=fam.split_dict(), seeds={"family_seed": cfg.family_seed, "seed": cfg.seed},
+        meta={"wall_time_s_last_session": round(wall_s, 1), "torch": torch.__version__})
+    storage.save_streamed(header, [c.part_path for c in chunks], path)
     for c in chunks:
         os.remove(c.part_path)
-    os.remove(cfg_path)
+    for f in os.listdir(parts_dir):  # config.json, and temp files of killed writers
+        os.remove(os.path.join(parts_dir, f))
     os.rmdir(parts_dir)
     return path
+
+
+def _run_ray(family, cfg, out_dir, todo, overrides, workers) -> None:
+    """One Ray task per unfinished chunk; every task writes its part file into the shared ``out_dir``."""
+    if not todo:
+        return
+    from tcmrl.parallel import init_ray
+
+    ray = init_ray(workers)
+    n_chunks = len(_chunks(cfg, get_family(family, seed=cfg.family_seed, split=cfg.split), ""))
+
+    def one_chunk(k: int) -> int:
+        torch.set_num_threads(1)
+        collect(family, cfg.profile, out_dir, progress=False, shard=(k, n_chunks), **overrides)
+        return k
+
+    remote = ray.remote(num_cpus=1)(one_chunk)
+    ray.get([remote.remote(c.index) for c in todo])
 
 
 def _save_part(path: str, traj: dict) -> None:
@@ -347,11 +450,28 @@ def _save_part(path: str, traj: dict) -> None:
     os.replace(tmp, path)
 
 
-def _load_part(path: str) -> dict:
+def _join_parts(path: str, sources: list[str], fields: list[str]) -> None:
+    """Concatenate the part files ``sources`` (in order) into ``path``, one source and field at a time."""
     import h5py
 
     try:
-        with h5py.File(path, "r") as f:
-            return {k: f[k][()] for k in f}
-    except OSError as e:
-        raise DataError(f"{path}: unreadable part file ({e}); delete it to redo that chunk") from None
+        shapes = []
+        for p in sources:
+            with h5py.File(p, "r") as f:
+                shapes.append({k: (f[k].shape, f[k].dtype) for k in fields})
+    except (OSError, KeyError) as e:
+        raise DataError(f"{os.path.dirname(path)}: unreadable rollout part ({e}); delete the chunk's "
+                        "files to redo it") from None
+    if not sources:
+        raise DataError(f"{path}: the chunk made no rollouts (no kept checkpoint reached?)")
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with h5py.File(tmp, "w") as out:
+        for k in fields:
+            n = sum(s[k][0][0] for s in shapes)
+            d = out.create_dataset(k, shape=(n, *shapes[0][k][0][1:]), dtype=shapes[0][k][1])
+            r0 = 0
+            for p, s in zip(sources, shapes):
+                with h5py.File(p, "r") as f:
+                    d[r0:r0 + s[k][0][0]] = f[k][()]
+                r0 += s[k][0][0]
+    os.replace(tmp, path)

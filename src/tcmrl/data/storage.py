@@ -87,32 +87,39 @@ def _atomic_path(path: str) -> str:
     return f"{path}.tmp-{os.getpid()}"
 
 
-def save(ds: Dataset, path: str) -> None:
-    """Write ``ds`` to ``path`` atomically (temp file, fsync, rename): a kill never leaves half a file."""
-    validate(ds, path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = _atomic_path(path)
+def _write_header(f: h5py.File, ds: Dataset) -> None:
+    """Root attributes, task parameters and the split: everything but the trajectories."""
     from tcmrl import __version__
 
+    f.attrs.update({
+        "format": FORMAT, "schema_version": SCHEMA_VERSION, "family": ds.family,
+        "profile": ds.profile, "package_version": ds.meta.get("package_version", __version__),
+        "created": ds.meta.get("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
+        "obs_dim": ds.obs_dim, "act_dim": ds.act_dim, "horizon": ds.horizon, "n_tasks": ds.n_tasks,
+        "config": json.dumps(ds.config, sort_keys=True), "split": json.dumps(ds.split),
+        "seeds": json.dumps(ds.seeds), "has_dense_rewards": ds.has_dense_rewards,
+        "meta": json.dumps({k: v for k, v in ds.meta.items() if k not in ("created", "package_version")},
+                           sort_keys=True),
+    })
+    for gname, arrays in {"tasks/params": ds.task_params, "tasks": {"is_test": ds.is_test}}.items():
+        g = f.require_group(gname)
+        for name, arr in arrays.items():
+            _create(g, name, arr.shape, arr.dtype)[()] = arr
+            g[name].attrs["sha256"] = sha256(arr)
+
+
+def _create(g: h5py.Group, name: str, shape: tuple, dtype) -> h5py.Dataset:
+    size = int(np.prod(shape))
+    return g.create_dataset(name, shape=shape, dtype=dtype, compression="lzf" if size > 4096 else None)
+
+
+def _atomic_h5(path: str, write) -> None:
+    """Run ``write(h5py.File)`` on a temp file, fsync it and rename it to ``path``."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = _atomic_path(path)
     try:
         with h5py.File(tmp, "w") as f:
-            f.attrs.update({
-                "format": FORMAT, "schema_version": SCHEMA_VERSION, "family": ds.family,
-                "profile": ds.profile, "package_version": ds.meta.get("package_version", __version__),
-                "created": ds.meta.get("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())),
-                "obs_dim": ds.obs_dim, "act_dim": ds.act_dim, "horizon": ds.horizon, "n_tasks": ds.n_tasks,
-                "config": json.dumps(ds.config, sort_keys=True), "split": json.dumps(ds.split),
-                "seeds": json.dumps(ds.seeds), "has_dense_rewards": ds.has_dense_rewards,
-                "meta": json.dumps({k: v for k, v in ds.meta.items() if k not in ("created", "package_version")},
-                                   sort_keys=True),
-            })
-            groups = {"tasks/params": ds.task_params, "tasks": {"is_test": ds.is_test},
-                      "trajectories": ds.trajectories}
-            for gname, arrays in groups.items():
-                g = f.require_group(gname)
-                for name, arr in arrays.items():
-                    d = g.create_dataset(name, data=arr, compression="lzf" if arr.size > 4096 else None)
-                    d.attrs["sha256"] = sha256(arr)
+            write(f)
             f.flush()
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
@@ -120,6 +127,57 @@ def save(ds: Dataset, path: str) -> None:
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def save(ds: Dataset, path: str) -> None:
+    """Write ``ds`` to ``path`` atomically (temp file, fsync, rename): a kill never leaves half a file."""
+    validate(ds, path)
+
+    def write(f):
+        _write_header(f, ds)
+        g = f.require_group("trajectories")
+        for name, arr in ds.trajectories.items():
+            _create(g, name, arr.shape, arr.dtype)[()] = arr
+            g[name].attrs["sha256"] = sha256(arr)
+
+    _atomic_h5(path, write)
+
+
+def save_streamed(header: Dataset, part_paths: list[str], path: str) -> None:
+    """Write a dataset whose trajectories lie in ``part_paths`` (HDF5 files of trajectory fields, in
+    order), one part and one field at a time: memory stays at one part's field, however large the
+    dataset. Checksums are computed incrementally over the same bytes as ``save`` (row order), so
+    the result equals ``save`` of the concatenation. ``header.trajectories`` names the fields
+    (arrays of any length, e.g. empty)."""
+    fields = list(header.trajectories)
+    where = path
+    rows, seen = [], np.zeros(header.n_tasks, bool)
+    for p in part_paths:  # validate every part (shapes, values, ranges) before anything is written
+        with h5py.File(p, "r") as f:
+            block = {k: f[k][()] for k in fields}
+        _check_trajectories(block, header, f"{where} (part {os.path.basename(p)})")
+        seen[np.unique(block["task_id"])] = True
+        rows.append(int(block["lengths"].shape[0]))
+    _check_coverage(seen, header, where)
+    _check_tasks(header, where)
+
+    def write(f):
+        _write_header(f, header)
+        g = f.require_group("trajectories")
+        n = sum(rows)
+        for k in fields:
+            h, d, r0 = hashlib.sha256(), None, 0
+            for p, nr in zip(part_paths, rows):
+                with h5py.File(p, "r") as pf:
+                    arr = np.ascontiguousarray(pf[k][()])
+                if d is None:
+                    d = _create(g, k, (n, *arr.shape[1:]), arr.dtype)
+                d[r0:r0 + nr] = arr
+                h.update(arr.tobytes())
+                r0 += nr
+            d.attrs["sha256"] = h.hexdigest()
+
+    _atomic_h5(path, write)
 
 
 def _read(f: h5py.File, key: str, path: str, verify: bool) -> np.ndarray:
@@ -184,7 +242,15 @@ def load(path: str, family: str | None = None, verify: bool = True) -> Dataset:
 def validate(ds: Dataset, path: str | None = None) -> None:
     """Shapes, dtypes, value ranges and task coverage; raise ``DataError`` naming the field."""
     where = path or ds.path or f"dataset[{ds.family}]"
-    tr = ds.trajectories
+    _check_trajectories(ds.trajectories, ds, where)
+    seen = np.zeros(ds.n_tasks, bool)
+    seen[np.unique(ds.trajectories["task_id"])] = True
+    _check_coverage(seen, ds, where)
+    _check_tasks(ds, where)
+
+
+def _check_trajectories(tr: dict, ds: Dataset, where: str) -> None:
+    """Shapes, NaN/inf, lengths and task-id ranges of a block of trajectories (the whole set or a part)."""
     for k in list(TRAJ_FIELDS) + list(INDEX_FIELDS):
         if k not in tr:
             raise DataError(f"{where}: missing field 'trajectories/{k}'")
@@ -206,10 +272,16 @@ def validate(ds: Dataset, path: str | None = None) -> None:
     tid = tr["task_id"]
     if tid.min() < 0 or tid.max() >= ds.n_tasks:
         raise DataError(f"{where}: field 'trajectories/task_id' outside [0, {ds.n_tasks})")
-    missing = np.setdiff1d(np.arange(ds.n_tasks), tid)
+
+
+def _check_coverage(seen: np.ndarray, ds: Dataset, where: str) -> None:
+    missing = np.flatnonzero(~seen)
     if missing.size:
         raise DataError(f"{where}: field 'trajectories/task_id' has no trajectories for tasks "
                         f"{missing[:10].tolist()}{'...' if missing.size > 10 else ''}")
+
+
+def _check_tasks(ds: Dataset, where: str) -> None:
     for k, v in ds.task_params.items():
         if v.shape[0] != ds.n_tasks:
             raise DataError(f"{where}: field 'tasks/params/{k}' has {v.shape[0]} rows, expected {ds.n_tasks}")
