@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from tcmrl.analysis.contexts import context_metrics, plot_tsne
+from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.analysis.report import mean_ci, variant_of
 
 
@@ -21,6 +21,17 @@ def test_context_metrics_hand_computed():
     assert m["inter_cosine"] == pytest.approx((0 + 1 / np.sqrt(2)) / 2)
     assert m["inter_euclidean"] == pytest.approx((np.sqrt(5) + np.sqrt(2)) / 2)
     assert m["inter_l1"] == pytest.approx(2.5)
+
+
+def test_online_context_identification_by_hand():
+    # 3 tasks with offline centroids at 0, 10 and 20 on a line (two offline contexts each, ids unsorted input order)
+    off = np.array([[[0.0], [0.0]], [[9.0], [11.0]], [[20.0], [20.0]]])
+    off_ids = np.array([4, 7, 9])
+    ep = np.array([[[1.0], [0.0]], [[16.0], [10.0]], [[20.0], [21.0]]])  # tasks 4, 7, 9; episode 0 and 1
+    o = online_context_identification(ep, np.array([4, 7, 9]), off, off_ids)
+    assert o["accuracy"] == pytest.approx([2 / 3, 1.0])  # task 7's first context (16) is nearer task 9's centroid
+    between = (10 + 20 + 10) / 3  # mean distance between different centroids
+    assert o["rel_distance"] == pytest.approx([(1 + 6 + 0) / 3 / between, (0 + 0 + 1) / 3 / between])
 
 
 def test_tsne_png(tmp_path):
@@ -70,7 +81,8 @@ def test_sweep_local_and_report(tiny_sweep):
     assert "-4.73 ± 0.12" in text  # the paper's value stands beside ours
     rows = open(out / "runs" / "report" / "table2.csv").read().splitlines()
     assert rows[0].startswith("family,method,seeds") and len(rows) == 3
-    for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv"):
+    assert "## Online contexts: task identification" in text
+    for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "online_contexts.csv"):
         assert os.path.exists(out / "runs" / "report" / f), f
     # a second sweep skips finished trials
     mtime = os.path.getmtime(os.path.join(runs[0], "eval", "results.json"))

@@ -32,6 +32,28 @@ def context_metrics(contexts: np.ndarray, labels: np.ndarray) -> dict[str, float
     return out
 
 
+def online_context_identification(episode_contexts: np.ndarray, task_ids: np.ndarray, offline_contexts: np.ndarray,
+                                  offline_ids: np.ndarray) -> dict[str, list[float]]:
+    """How well the contexts inferred online (meta-testing) identify their task, episode by episode.
+
+    ``episode_contexts`` (n, E, z): the context of each episode of each of n tasks ``task_ids``;
+    ``offline_contexts`` (m, k, z) of tasks ``offline_ids``: k offline-trajectory contexts per task.
+    Per episode: ``accuracy``, the share of tasks whose online context is nearest (Euclidean) to their
+    own offline centroid among the n tasks' centroids; ``rel_distance``, the mean distance to the own
+    centroid over the mean distance between different tasks' centroids (< 1: closer to its own task).
+    """
+    rows = np.searchsorted(offline_ids, task_ids)
+    cent = np.asarray(offline_contexts, np.float64).mean(1)[rows]  # (n, z), in task_ids order
+    n = len(task_ids)
+    between = np.linalg.norm(cent[:, None] - cent[None], axis=-1)[~np.eye(n, dtype=bool)].mean()
+    acc, rel = [], []
+    for e in range(episode_contexts.shape[1]):
+        d = np.linalg.norm(np.asarray(episode_contexts[:, e], np.float64)[:, None] - cent[None], axis=-1)  # (n, n)
+        acc.append(float((d.argmin(1) == np.arange(n)).mean()))
+        rel.append(float(np.diag(d).mean() / max(between, 1e-12)))
+    return {"accuracy": acc, "rel_distance": rel}
+
+
 def tsne_embed(contexts: np.ndarray, dim: int = 2, seed: int = 0) -> np.ndarray:
     from sklearn.manifold import TSNE
 

@@ -16,7 +16,7 @@ from collections import defaultdict
 
 import numpy as np
 
-from tcmrl.analysis.contexts import context_metrics, plot_tsne
+from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
 from tcmrl.envs import paper_family
 from tcmrl.errors import ConfigError
@@ -272,6 +272,34 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         rows.append([family, method] + [avg[k] for k in keys])
     _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", "intra_cosine", "intra_euclidean",
                                                      "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"], rows)
+
+    # Online contexts: does the context inferred during meta-testing identify the task? (every variant)
+    groups = defaultdict(list)
+    for r in runs:
+        groups[(r["cfg"]["family"], r["cfg"]["method"], r["variant"])].append(r)
+    md += ["", "## Online contexts: task identification during meta-testing (test tasks)", "",
+           "Per adaptation episode (the first with random actions, then the policy; the last is the evaluation "
+           "rollout): share of test tasks whose episode context is nearest to their own offline-context centroid, "
+           "and the distance to it over the mean distance between task centroids (`analysis.contexts."
+           "online_context_identification`). Mean over seeds.", "",
+           "| family | method | variant | seeds | accuracy per episode | relative distance per episode |",
+           "|---|---|---|---|---|---|"]
+    rows = []
+    for (family, method, variant), rs in sorted(groups.items()):
+        accs, rels = [], []
+        for r in rs:
+            z = np.load(os.path.join(r["path"], "eval", "contexts.npz"), allow_pickle=False)
+            o = online_context_identification(z["ood_episode_contexts"], z["ood_task_ids"], z["offline_contexts"],
+                                              z["offline_task_ids"])
+            accs.append(o["accuracy"])
+            rels.append(o["rel_distance"])
+        acc, rel = np.mean(accs, 0), np.mean(rels, 0)
+        md.append(f"| {family} | {method} | {variant} | {len(rs)} | {' → '.join(f'{a:.2f}' for a in acc)} | "
+                  f"{' → '.join(f'{d:.2f}' for d in rel)} |")
+        rows.append([family, method, variant, len(rs), " ".join(f"{a:.4f}" for a in acc),
+                     " ".join(f"{d:.4f}" for d in rel)])
+    _write_csv(os.path.join(out_dir, "online_contexts.csv"), ["family", "method", "variant", "seeds",
+                                                              "accuracy_per_episode", "rel_distance_per_episode"], rows)
 
     # Table 8: cost
     md += ["", "## Table 8: cost per run (this machine)", "",
