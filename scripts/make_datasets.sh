@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Produce the datasets reported in docs/results.md (resumable: rerun after an interruption).
-# Usage: bash scripts/make_datasets.sh [OUT_DIR]   -- logs go to logs/collect-<family>-<profile>.log
+# Usage: [FAMILIES="f1 f2"] bash scripts/make_datasets.sh [OUT_DIR]   -- logs: logs/collect-<family>-<profile>.log
+# (wall time and peak RSS of each call are appended to its log by /usr/bin/time)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-datasets}
@@ -13,7 +14,12 @@ run() {  # family profile
   /usr/bin/time -f "== wall %e s, max RSS %M KB" .venv/bin/tcmrl collect --family "$1" --profile "$2" \
       --out "$OUT" >> "$log" 2>&1
 }
-run point-robot paper
-run sparse-point-robot paper
-run point-robot-wind paper
-run cheetah-vel fast
+# Each family is one resumable call; pass family names to make only those (default: all, in this order).
+ALL="point-robot sparse-point-robot sparse-point-robot-pearl point-robot-wind cheetah-vel hopper-rand-params
+     walker-rand-params ant-goal humanoid-dir"
+for fam in ${FAMILIES:-$ALL}; do
+  case $fam in
+    *point-robot*) run "$fam" paper ;;
+    *) run "$fam" fast ;;
+  esac
+done

@@ -2,6 +2,8 @@
 # The evidence runs of docs/results.md, as resumable sweeps (rerun to continue after an interruption).
 # Two lanes run side by side, one core each:  bash scripts/run_evidence.sh A  and  ... B
 # Lane C: the same point-robot / cheetah runs with matmul_precision=bf16 (parity with the float32 runs).
+# Lanes D, E, F (session 4, the SPEC §7 defaults, bf16): point-robot seeds 0-2 (TCMRL, FOCAL, TCMRL no-cycl);
+# Half-Cheetah-Vel TCMRL and FOCAL, seed 0, to the paper's 40k steps (resumable: rerun to continue).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -11,7 +13,10 @@ case "$lane" in
   A) grids="point-robot-tcmrl point-robot-ablations cheetah-vel" ;;
   B) grids="point-robot-focal sparse-wind" ;;
   C) grids="point-robot-bf16 cheetah-vel-bf16" ;;
-  *) echo "lane must be A, B or C" >&2; exit 2 ;;
+  D) grids="point-robot-v2-s0 point-robot-v2-s1 point-robot-v2-s2" ;;
+  E) grids="cheetah-vel-v2-tcmrl" ;;
+  F) grids="cheetah-vel-v2-focal" ;;
+  *) echo "lane must be A, B, C, D, E or F" >&2; exit 2 ;;
 esac
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"

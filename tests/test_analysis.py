@@ -149,6 +149,9 @@ def test_sweep_resumes_an_interrupted_trial_with_its_saved_config(tiny_sweep, tm
     Trainer(cfg, run).fit(stop_at=4, progress=False)  # interrupted at step 4, with a non-default lr
     t = {"family": "point-robot", "method": "focal", "variant": "full", "seed": 0, "run": run, "steps": 8,
          "data": data, "collect_profile": "quick", "overrides": {}, "data_dir": str(tmp_path)}
+    from tcmrl.evaluation import evaluate_run
+
+    evaluate_run(run, splits=("test",))  # a look at the step-4 checkpoint must not mark the trial finished
     assert run_trial(t) == run
     res = json.load(open(os.path.join(run, "eval", "results.json")))
     assert res["step"] == 8 and json.load(open(os.path.join(run, "config.json")))["lr"] == 5e-4
@@ -159,6 +162,9 @@ def test_report_names_config_differences_within_a_cell():
 
     runs = [{"cfg": {"seed": 0, "lr": 3e-4}}, {"cfg": {"seed": 1, "lr": 1e-3, "K": 16}}]
     assert config_differences(runs) == ["lr"]  # K = 16 is the default, the missing field counts as it
+    # a run saved before enc_out existed was trained with the linear encoder (config.LEGACY_VALUES)
+    assert config_differences([{"cfg": {}}, {"cfg": {"enc_out": "tanh"}}]) == ["enc_out"]
+    assert config_differences([{"cfg": {}}, {"cfg": {"enc_out": "linear"}}]) == []
     assert config_differences(runs[:1]) == []
 
 

@@ -165,7 +165,8 @@ def test_brac_step_logs_divergence_and_alpha_moves_by_the_rule(tmp_path):
     from tcmrl.data import collect
     from tcmrl.train import Trainer
 
-    data = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d"), progress=False)
+    data = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d"), progress=False, total_steps=60,
+                   random_steps=60, update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=2)
     cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, steps=3, alpha_init=50.0)
     tr = Trainer(cfg, str(tmp_path / "r"))
     a0 = tr.ac.alpha.item()

@@ -62,8 +62,9 @@ def run_trial(t: dict, threads: int = 1) -> str:
     from tcmrl.evaluation import evaluate_run
     from tcmrl.train import CHECKPOINT, Trainer
 
-    if os.path.exists(os.path.join(t["run"], "eval", "results.json")):
-        return t["run"]
+    done_at = _evaluated_at(t["run"])
+    if done_at >= 0 and done_at >= (t["steps"] or 0):
+        return t["run"]  # finished: trained to the requested steps and evaluated there
     resume = os.path.exists(os.path.join(t["run"], CHECKPOINT))
     if resume:  # an interrupted trial continues with the config it started with (defaults may have moved)
         cfg = load_config(os.path.join(t["run"], "config.json"))
@@ -78,6 +79,18 @@ def run_trial(t: dict, threads: int = 1) -> str:
     Trainer(cfg, t["run"], resume=resume).fit(progress=False)
     evaluate_run(t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
+
+
+def _evaluated_at(run: str) -> int:
+    """The step at which ``run`` was last evaluated (-1: never). A run evaluated before its requested
+    steps (a look at a checkpoint mid-way) is resumed, not skipped."""
+    import json
+
+    try:
+        with open(os.path.join(run, "eval", "results.json")) as fh:
+            return int(json.load(fh).get("step", -1))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return -1
 
 
 def _collect_first(grid: dict) -> None:

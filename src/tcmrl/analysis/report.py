@@ -84,11 +84,14 @@ def load_runs(paths: list[str]) -> list[dict]:
 def config_differences(runs: list[dict]) -> list[str]:
     """Config fields (other than seed) whose values differ between runs pooled into one cell.
 
-    A field missing from an older run's config.json counts as the default of this tcmrl version.
+    A field missing from an older run's config.json counts as the value it was trained with: the
+    legacy value where one is recorded (``config.LEGACY_VALUES``), else this version's default.
     """
     import dataclasses
 
-    base = dataclasses.asdict(TrainConfig())
+    from tcmrl.config import LEGACY_VALUES
+
+    base = {**dataclasses.asdict(TrainConfig()), **LEGACY_VALUES}
     cfgs = [{**base, **r["cfg"]} for r in runs]
     keys = sorted(set().union(*cfgs) - {"seed"})
     return [k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
