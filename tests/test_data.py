@@ -330,3 +330,28 @@ def test_rollout_blocks_bound_the_envs_and_keep_every_trajectory(tmp_path):
     np.testing.assert_allclose(whole.trajectories["observations"][:, 0].std(0),
                                blocks.trajectories["observations"][:, 0].std(0), rtol=0.5)
     assert not np.array_equal(whole.trajectories["actions"], blocks.trajectories["actions"])
+
+
+def test_streamed_save_equals_save_and_validates_each_part(tmp_path, quick_file):
+    from tcmrl.data.collect import _save_part
+    from tcmrl.data.storage import save_streamed
+
+    ds = load(quick_file)
+    cuts = [0, 7, 150, ds.n_trajectories]
+    parts = []
+    for k, (a, b) in enumerate(zip(cuts, cuts[1:])):
+        parts.append(str(tmp_path / f"p{k}.h5"))
+        _save_part(parts[-1], {f: v[a:b] for f, v in ds.trajectories.items()})
+    header = _copy(ds)
+    header.trajectories = {f: np.zeros(0) for f in ds.trajectories}
+    save_streamed(header, parts, str(tmp_path / "streamed.h5"))
+    save(ds, str(tmp_path / "whole.h5"))
+    _same_content(str(tmp_path / "whole.h5"), str(tmp_path / "streamed.h5"))
+    bad = {f: v[:5].copy() for f, v in ds.trajectories.items()}
+    bad["rewards"][0, 0] = np.nan
+    _save_part(str(tmp_path / "bad.h5"), bad)
+    with pytest.raises(DataError, match=r"part bad.h5\): field 'trajectories/rewards' contains NaN"):
+        save_streamed(header, [parts[0], str(tmp_path / "bad.h5")], str(tmp_path / "x.h5"))
+    with pytest.raises(DataError, match="no trajectories for tasks"):  # coverage over all parts
+        save_streamed(header, parts[:1], str(tmp_path / "y.h5"))
+    assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
