@@ -229,3 +229,16 @@ def test_pin_mmap_threshold_respects_zero_and_the_environment(monkeypatch):
         assert pin_mmap_threshold(16) is True
     with pytest.raises(ConfigError, match="malloc_mmap_threshold_mib"):
         make_train_config("point-robot", malloc_mmap_threshold_mib=-1)
+
+
+def test_k_is_refused_before_allocating_and_ignored_by_methods_without_it(data_file, tmp_path):
+    # TCMRL: K = 1e6 would chain 50,000 trajectories per sequence; refused with the estimate, nothing allocated
+    cfg = make_train_config("point-robot", "tcmrl", data=data_file, K=1_000_000)  # the paper's network sizes
+    with pytest.raises(ConfigError, match=r"needs ~[0-9.]+ GiB for the encoder alone"):
+        Trainer(cfg, str(tmp_path / "t"))
+    assert not (tmp_path / "t" / "checkpoint.pt").exists()
+    # FOCAL has no K: its sequences stay one trajectory long whatever K says
+    tr = Trainer(_cfg(data_file, "focal", K=1_000_000), str(tmp_path / "f"))
+    assert tr.concat == 1
+    # TCMRL without L_Cycl needs no long sequences either
+    assert Trainer(_cfg(data_file, K=1_000, w_cycl=0.0), str(tmp_path / "n")).concat == 1

@@ -81,6 +81,23 @@ def _write_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
+def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> None:
+    """Refuse a meta-batch whose context pass cannot fit in memory, before allocating it: the encoder's
+    inputs and activations (forward and backward) for B x J sequences of T transitions."""
+    width = cfg.enc_hidden or cfg.hidden
+    layers = cfg.enc_layers or cfg.n_hidden
+    per_transition = 4 * (2 * (2 * obs_dim + act_dim + 1) + 3 * width * layers + 4 * cfg.latent)
+    need = cfg.meta_batch * cfg.n_ctx_traj * T * per_transition
+    try:
+        avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > 0.8 * avail:
+        raise ConfigError(f"config: a meta-batch of {cfg.meta_batch} tasks x {cfg.n_ctx_traj} context sequences of "
+                          f"{T} transitions needs ~{need / 2**30:.1f} GiB for the encoder alone, more than this "
+                          f"machine's {avail / 2**30:.1f} GiB (lower 'K', 'ctx_concat', 'meta_batch' or 'n_ctx_traj')")
+
+
 def _context_spread(c_seq: torch.Tensor) -> dict[str, float]:
     """Mean Euclidean distance of same-task and of different-task sequence contexts in the batch (B, J, z):
     a cheap watch on collapse (both near 0) or on contexts that ignore the task (equal)."""
@@ -114,10 +131,12 @@ class Trainer:
                               f"{self.data.n_tasks} training tasks")
         H = ds.horizon
         self.seq_len = cfg.ctx_len or H
-        self.concat = 1 if cfg.ctx_len else (cfg.ctx_concat or max(1, math.ceil(cfg.K / H)))
-        if cfg.method == "tcmrl" and cfg.w_cycl and cfg.K > self.seq_len * self.concat:
+        need = get_method(cfg.method).min_sequence_length(cfg)
+        self.concat = 1 if cfg.ctx_len else (cfg.ctx_concat or max(1, math.ceil(need / H)))
+        if need > self.seq_len * self.concat:
             raise ConfigError(f"config field 'K' = {cfg.K} exceeds the context sequence length "
                               f"{self.seq_len * self.concat}")
+        _check_batch_fits(cfg, self.seq_len * self.concat, ds.obs_dim, ds.act_dim)
         obs_dim, act_dim = ds.obs_dim, ds.act_dim
         with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
             torch.manual_seed(cfg.seed)

@@ -63,5 +63,11 @@ class ContextMethod(nn.Module):
         super().__init__()
         self.cfg = cfg
 
+    @staticmethod
+    def min_sequence_length(cfg) -> int:
+        """The shortest context sequence the method's losses need (TCMRL: its subtrajectory length K).
+        The trainer chains whole trajectories until a sequence is at least this long."""
+        return 1
+
     def loss(self, batch: ContextBatch) -> tuple[torch.Tensor, dict[str, float]]:
         raise NotImplementedError

@@ -167,6 +167,10 @@ class TCMRL(ContextMethod):
         # The bilinear score of Eq. 11/13; a parameter of this module, so it is in the optimiser.
         self.W = nn.Parameter(torch.eye(z) + 0.01 * torch.randn(z, z))
 
+    @staticmethod
+    def min_sequence_length(cfg) -> int:
+        return cfg.K if cfg.w_cycl and (cfg.use_for or cfg.use_back or cfg.use_inv) else 1
+
     def loss(self, batch: ContextBatch):
         cfg = self.cfg
         B, J, T, z = batch.c_t.shape
