@@ -57,20 +57,24 @@ def cmd_envs(args) -> int:
     return 0
 
 
-def _parse_overrides(items: list[str] | None) -> dict:
-    """``--set key=value`` pairs; values parsed as JSON where possible (numbers, true/false)."""
-    import json
+def _parse_overrides(items: list[str] | None, reserved: tuple[str, ...], cls=None) -> dict:
+    """``--set key=value`` pairs, values kept as strings: the config parses each by its field's type
+    (``tcmrl.config.coerce``), so ``use_for=False`` is a bool and ``K=abc`` a one-line error. Keys in
+    ``reserved`` have their own option (``--family``, ``--data``, ...) and are refused."""
+    from tcmrl.config import reject_reserved
 
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise TcmrlError(f"--set expects key=value, got '{item}'")
+            raise ConfigError(f"--set expects key=value, got '{item}'")
         k, v = item.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
+        out[k.strip()] = v
+    reject_reserved(out, reserved, "--set")
+    if cls is None:
+        from tcmrl.config import TrainConfig as cls
+    from tcmrl.config import coerce_fields
+
+    return coerce_fields(cls, out, "--set", text=True)
 
 
 def cmd_collect(args) -> int:
@@ -78,7 +82,9 @@ def cmd_collect(args) -> int:
     from tcmrl.data.info import format_summary, summary
 
     t0 = time.time()
-    over = _parse_overrides(args.set)
+    from tcmrl.data import CollectConfig
+
+    over = _parse_overrides(args.set, ("family", "profile"), CollectConfig)
     if args.merge:
         path = merge_shards(args.family, args.profile, out_dir=args.out, **over)
     else:
@@ -124,7 +130,7 @@ def cmd_train(args) -> int:
     from tcmrl.config import make_train_config
     from tcmrl.train import Trainer
 
-    overrides = _parse_overrides(args.set)
+    overrides = _parse_overrides(args.set, ("family", "method", "preset", "variant", "data"))
     variant = args.variant
     for flag, name in ABLATION_FLAGS.items():
         if getattr(args, flag):

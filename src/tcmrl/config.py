@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
+import typing
 from dataclasses import dataclass
 
 from tcmrl.errors import ConfigError
@@ -163,6 +166,70 @@ VARIANTS: dict[str, dict] = {
 }
 
 
+_INT = re.compile(r"[+-]?\d+")
+_TRUE, _FALSE = ("true", "1"), ("false", "0")
+
+
+def coerce(kind, value, what: str, text: bool = False):
+    """``value`` as a field of type ``kind`` (bool | int | float | str), or a ConfigError naming ``what``.
+
+    ``text=True`` (``--set key=value``): strings are parsed by the field's type. Otherwise (JSON grids,
+    saved configs, Python calls) the value must already have the type. Either way a bool takes only
+    true/false/1/0, an int rejects 1e4 and 32.5, a float takes any finite number.
+    """
+    if isinstance(value, str) and not text and kind is not str:
+        raise ConfigError(f"{what} must be {kind.__name__}, got the string {value!r}")
+    bad = ConfigError(f"{what} must be {kind.__name__ if kind is not bool else 'true/false/1/0'}, got {value!r}")
+    if kind is bool:
+        if isinstance(value, str):
+            if value.lower() in _TRUE + _FALSE:
+                return value.lower() in _TRUE
+            raise bad
+        if isinstance(value, bool) or (isinstance(value, int) and value in (0, 1)):
+            return bool(value)
+        raise bad
+    if kind is int:
+        if isinstance(value, str) and _INT.fullmatch(value.strip()):
+            return int(value)
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad
+    if kind is float:
+        try:
+            x = float(value) if isinstance(value, str) else (float(value) if isinstance(value, (int, float))
+                                                             and not isinstance(value, bool) else None)
+        except ValueError:
+            x = None
+        if x is None or not math.isfinite(x):
+            raise bad
+        return x
+    if kind is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    raise TypeError(f"unsupported field type {kind}")
+
+
+def reject_reserved(keys, reserved: tuple[str, ...], where: str) -> None:
+    """Keys that have their own option (``--family``, a grid's ``seeds``, ...) are not overrides."""
+    for k in keys:
+        if k in reserved:
+            raise ConfigError(f"{where}: '{k}' is not an override; it has its own option or grid field")
+
+
+def coerce_fields(cls, values: dict, where: str, reserved: tuple[str, ...] = (), text: bool = False) -> dict:
+    """Every value of ``values`` as the type of its field of dataclass ``cls`` (unknown or reserved keys
+    are a ConfigError naming them); ``text``: the values are strings to parse (``--set``)."""
+    hints = typing.get_type_hints(cls)
+    reject_reserved(values, reserved, where)
+    out = {}
+    for k, v in values.items():
+        if k not in hints:
+            raise ConfigError(f"{where}: unknown field '{k}'")
+        out[k] = coerce(hints[k], v, f"{where} field '{k}'", text)
+    return out
+
+
 def make_train_config(family: str, method: str = "tcmrl", preset: str = "", variant: str = "full",
                       **overrides) -> TrainConfig:
     if family not in FAMILY_DEFAULTS:
@@ -171,10 +238,7 @@ def make_train_config(family: str, method: str = "tcmrl", preset: str = "", vari
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant '{variant}' (choose from {', '.join(VARIANTS)})")
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    bad = sorted(set(overrides) - names)
-    if bad:
-        raise ConfigError(f"unknown train config field(s) {bad}")
+    overrides = coerce_fields(TrainConfig, overrides, "train config", reserved=("family", "method", "preset"))
     values = {**FAMILY_DEFAULTS[family], **METHOD_DEFAULTS.get(method, {}), **(PRESETS[preset] if preset else {}),
               **VARIANTS[variant], **overrides}
     cfg = TrainConfig(family=family, method=method, preset=preset, **values)
@@ -215,6 +279,6 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
 
 def load_config(path: str) -> TrainConfig:
     raw = read_json_fields(path, {f.name for f in dataclasses.fields(TrainConfig)}, "config")
-    cfg = TrainConfig(**{**LEGACY_VALUES, **raw})
+    cfg = TrainConfig(**coerce_fields(TrainConfig, {**LEGACY_VALUES, **raw}, path))
     check(cfg)
     return cfg

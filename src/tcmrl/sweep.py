@@ -34,6 +34,12 @@ def load_grid(path: str) -> dict:
             raise ConfigError(f"{path}: missing grid field '{k}'")
     grid.setdefault("variants", ["full"])
     grid.setdefault("overrides", {})
+    from tcmrl.config import reject_reserved
+
+    if not isinstance(grid["overrides"], dict):
+        raise ConfigError(f"{path}: grid field 'overrides' must be an object")
+    reject_reserved(grid["overrides"], ("family", "method", "variant", "seed", "data", "steps", "preset"),
+                    f"{path}: grid field 'overrides'")
     grid.setdefault("data", {})
     return grid
 

@@ -122,10 +122,9 @@ def make_config(family: str, profile: str | None = None, **overrides) -> Collect
     profile = profile or DEFAULT_PROFILE[family]
     if profile not in PROFILES[family]:
         raise ConfigError(f"unknown profile '{profile}' for {family}; choose one of {sorted(PROFILES[family])}")
-    names = {f.name for f in dataclasses.fields(CollectConfig)}
-    bad = sorted(set(overrides) - names)
-    if bad:
-        raise ConfigError(f"unknown collect config field(s) {bad}")
+    from tcmrl.config import coerce_fields
+
+    overrides = coerce_fields(CollectConfig, overrides, "collect config", reserved=("family", "profile"))
     cfg = CollectConfig(family=family, profile=profile, **{**PROFILES[family][profile], **overrides})
     cfg.check()
     return cfg

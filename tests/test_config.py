@@ -1,0 +1,81 @@
+"""The typed override parser: ``--set``, grid overrides and saved configs go through one coercion."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tcmrl.config import TrainConfig, coerce, load_config, make_train_config
+from tcmrl.data import make_config
+from tcmrl.errors import ConfigError
+
+
+@pytest.mark.parametrize("kind,value,want", [
+    (bool, "true", True), (bool, "False", False), (bool, "1", True), (bool, "0", False), (bool, True, True),
+    (bool, 0, False), (int, "32", 32), (int, "-3", -3), (int, 7, 7), (float, "1e-3", 1e-3), (float, 2, 2.0),
+    (float, "0.5", 0.5), (str, "bf16", "bf16"),
+])
+def test_coerce_accepts(kind, value, want):
+    got = coerce(kind, value, "f", text=isinstance(value, str))  # strings only as --set text
+    assert got == want and type(got) is kind
+    if isinstance(value, str) and kind is not str:  # from JSON or Python a string is not a number
+        with pytest.raises(ConfigError, match="got the string"):
+            coerce(kind, value, "f")
+
+
+@pytest.mark.parametrize("kind,value", [
+    (bool, "maybe"), (bool, 2), (bool, "yes"), (int, "1e4"), (int, "32.5"), (int, 32.5), (int, 1e4), (int, True),
+    (int, "abc"), (int, None), (float, "abc"), (float, "nan"), (float, True), (float, None), (float, [1]),
+    (str, 3), (str, None),
+])
+def test_coerce_refuses(kind, value):
+    with pytest.raises(ConfigError, match="field 'x' must be"):
+        coerce(kind, value, "config field 'x'", text=True)
+
+
+def test_overrides_are_typed_everywhere(tmp_path):
+    from tcmrl.config import coerce_fields
+
+    over = coerce_fields(TrainConfig, {"use_for": "False", "K": "8", "lr": "1e-3"}, "--set", text=True)
+    cfg = make_train_config("point-robot", "tcmrl", **over)
+    assert cfg.use_for is False and cfg.K == 8 and cfg.lr == 1e-3  # --set use_for=False turns the term off
+    for bad in ({"K": "8"}, {"hidden": 1.5}, {"gamma": [1]}, {"meta_batch": None}, {"use_inv": "maybe"}):
+        with pytest.raises(ConfigError, match=f"train config field '{next(iter(bad))}' must be"):
+            make_train_config("point-robot", "tcmrl", **bad)
+    with pytest.raises(ConfigError, match="unknown field 'nope'"):
+        make_train_config("point-robot", "tcmrl", nope=1)
+    with pytest.raises(ConfigError, match="collect config field 'n_traj' must be int"):
+        make_config("point-robot", "quick", n_traj=2.5)
+    # a saved config.json with a wrong-typed field is refused, naming the file and the field
+    raw = json.loads(TrainConfig().to_json())
+    raw["hidden"] = "256"
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(raw))
+    with pytest.raises(ConfigError, match=r"config.json field 'hidden' must be int"):
+        load_config(str(path))
+
+
+@pytest.mark.parametrize("cmd,setting,message", [
+    ("train", "K=abc", "field 'K' must be int"), ("train", "use_for=maybe", "field 'use_for' must be true/false"),
+    ("train", "family=ant-goal", "'family' is not an override"), ("train", "data=y.h5", "'data' is not an override"),
+    ("collect", "profile=paper", "'profile' is not an override"), ("collect", "n_traj=1e4", "'n_traj' must be int"),
+])
+def test_cli_bad_set_is_one_line_exit_2(tmp_path, cmd, setting, message):
+    extra = ["--data", "x.h5"] if cmd == "train" else []
+    r = subprocess.run([sys.executable, "-m", "tcmrl.cli", cmd, "--family", "point-robot", *extra,
+                        "--out", str(tmp_path / "r"), "--set", setting], capture_output=True, text=True)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().count("\n") == 0 and message in r.stderr, r.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_grid_overrides_are_checked(tmp_path):
+    from tcmrl.sweep import load_grid
+
+    for over, message in (({"data": "x.h5"}, "'data' is not an override"), ([1], "must be an object")):
+        path = tmp_path / "g.json"
+        path.write_text(json.dumps({"out": "o", "families": ["point-robot"], "methods": ["tcmrl"], "seeds": [0],
+                                    "overrides": over}))
+        with pytest.raises(ConfigError, match=message):
+            load_grid(str(path))
