@@ -79,3 +79,11 @@ def test_grid_overrides_are_checked(tmp_path):
                                     "overrides": over}))
         with pytest.raises(ConfigError, match=message):
             load_grid(str(path))
+
+
+@pytest.mark.parametrize("out,message", [("/proc/nope", "No such file"), ("/etc/hostname", "not a directory")])
+def test_unusable_out_is_one_line_exit_2(out, message):
+    r = subprocess.run([sys.executable, "-m", "tcmrl.cli", "collect", "--family", "point-robot", "--profile", "quick",
+                        "--quiet", "--out", out], capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
+    assert f"{out}: cannot use as output directory" in r.stderr and message in r.stderr

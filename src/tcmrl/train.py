@@ -33,6 +33,7 @@ from tcmrl.config import TrainConfig, load_config
 from tcmrl.data import TaskData, load
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
+from tcmrl.files import ensure_dir
 from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
 from tcmrl.nets import ContextEncoder, bf16_matmul_supported, matmul_precision
@@ -152,7 +153,7 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = 0
         self.train_time = 0.0
-        os.makedirs(run_dir, exist_ok=True)
+        ensure_dir(run_dir, "run directory")
         cfg_path = os.path.join(run_dir, "config.json")
         if resume:
             if not os.path.exists(os.path.join(run_dir, CHECKPOINT)):

@@ -34,6 +34,7 @@ from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
 from tcmrl.envs import get_family
 from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
+from tcmrl.files import ensure_dir
 from tcmrl.rollout import run_episodes, vector_step
 
 POINT_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind")
@@ -315,6 +316,8 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     (``workers`` CPUs on a new local instance, or the cluster at ``RAY_ADDRESS``), then merge.
     """
     cfg = make_config(family, profile, **overrides)
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"collect: unknown backend '{backend}' (local | ray)")
     path = dataset_path(out_dir, family, cfg.profile)
     if os.path.exists(path):
         existing = storage.load(path, family=family)
@@ -328,15 +331,12 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     fam = get_family(family, seed=cfg.family_seed, split=cfg.split)
-    parts_dir = os.path.join(out_dir, f".{family}-{cfg.profile}.parts")
-    os.makedirs(parts_dir, exist_ok=True)
+    parts_dir = ensure_dir(os.path.join(ensure_dir(out_dir), f".{family}-{cfg.profile}.parts"))
     _claim_parts_dir(parts_dir, cfg)
     chunks = _chunks(cfg, fam, parts_dir)
     if backend == "ray":
         out_dir = os.path.abspath(out_dir)  # Ray workers may start elsewhere; the file system must be shared
         _run_ray(family, cfg, out_dir, [c for c in chunks if not os.path.exists(c.part_path)], overrides, workers)
-    elif backend != "local":
-        raise ConfigError(f"collect: unknown backend '{backend}' (local | ray)")
     mine = chunks if shard is None else [c for c in chunks if c.index % shard[1] == shard[0]]
     t0 = time.time()
     todo = [c for c in mine if not os.path.exists(c.part_path)]
