@@ -180,7 +180,7 @@ def test_cli_bad_input_exit_2(tmp_path, capsys):
     assert main(["collect", "--family", "point-robot", "--profile", "huge", "--out", str(tmp_path)]) == 2
     assert "unknown profile 'huge'" in capsys.readouterr().err
     assert main(["collect", "--family", "point-robot", "--set", "nope=1", "--out", str(tmp_path)]) == 2
-    assert "collect config: unknown field 'nope'" in capsys.readouterr().err
+    assert "--set: unknown field 'nope'" in capsys.readouterr().err
 
 
 def test_profiles_are_visible_configs():
