@@ -12,7 +12,7 @@ run() {  # family profile
   local log="logs/collect-$1-$2.log"
   echo "== $(date -u +%FT%TZ) start $1/$2" >> "$log"
   /usr/bin/time -f "== wall %e s, max RSS %M KB" .venv/bin/tcmrl collect --family "$1" --profile "$2" \
-      --out "$OUT" >> "$log" 2>&1
+      --out "$OUT" --quiet >> "$log" 2>&1
 }
 # Each family is one resumable call; pass family names to make only those (default: all, in this order).
 ALL="point-robot sparse-point-robot sparse-point-robot-pearl point-robot-wind cheetah-vel hopper-rand-params
