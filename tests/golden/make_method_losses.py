@@ -1,0 +1,36 @@
+"""Write tests/golden/method_losses.json: the logs of three training steps of TCMRL and FOCAL (tiny config,
+point-robot quick data), made once with the code before the method-seam refactor (issue 11) and compared
+exactly by tests/test_methods.py::test_losses_bit_identical_to_before_the_seam. Rerun only on purpose."""
+
+import json
+import os
+import sys
+import tempfile
+
+import torch
+
+from tcmrl.config import make_train_config
+from tcmrl.data import collect
+from tcmrl.train import Trainer
+
+CASES = [("tcmrl", False), ("tcmrl", True), ("focal", False), ("focal", True)]
+
+
+def logs_of(data: str, method: str, brac: bool, run_dir: str) -> list[dict]:
+    cfg = make_train_config("point-robot", method, preset="tiny", data=data, steps=3, brac=brac)
+    tr = Trainer(cfg, run_dir)
+    return [tr.train_step() for _ in range(3)]
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        data = collect("point-robot", "quick", out_dir=tmp, progress=False)
+        out = {f"{m}-brac{int(b)}": [{k: float(v).hex() for k, v in lg.items()}
+                                     for lg in logs_of(data, m, b, os.path.join(tmp, f"{m}{b}"))]
+               for m, b in CASES}
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "method_losses.json")
+    with open(path + ".tmp", "w") as fh:
+        json.dump(out, fh, indent=1, sort_keys=True)
+    os.replace(path + ".tmp", path)
+    print(path, file=sys.stderr)
