@@ -4,6 +4,7 @@
 # Lane C: the same point-robot / cheetah runs with matmul_precision=bf16 (parity with the float32 runs).
 # Lanes D, E, F (session 4, the SPEC §7 defaults, bf16): point-robot seeds 0-2 (TCMRL, FOCAL, TCMRL no-cycl);
 # Half-Cheetah-Vel TCMRL and FOCAL, seed 0, to the paper's 40k steps (resumable: rerun to continue).
+# Lane G (session 5, issue 11): CSRO, UNICORN and ER-TRL on Point-Robot, seeds 0-2, 10k steps, bf16.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -16,7 +17,8 @@ case "$lane" in
   D) grids="point-robot-v2-s0 point-robot-v2-s1 point-robot-v2-s2" ;;
   E) grids="cheetah-vel-v2-tcmrl" ;;
   F) grids="cheetah-vel-v2-focal" ;;
-  *) echo "lane must be A, B, C, D, E or F" >&2; exit 2 ;;
+  G) grids="point-robot-baselines-s0 point-robot-baselines-s1 point-robot-baselines-s2" ;;
+  *) echo "lane must be A, B, C, D, E, F or G" >&2; exit 2 ;;
 esac
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
-from tcmrl.analysis.report import mean_ci, variant_of
+from tcmrl.analysis.report import mean_ci
+from tcmrl.methods import get_method
 
 
 def test_context_metrics_hand_computed():
@@ -51,12 +52,16 @@ def test_bootstrap_ci():
 
 
 def test_variant_naming():
+    """A saved config names its variant; a flat config of sessions 1-4 has it recovered from its switches."""
     from dataclasses import asdict
 
-    from tcmrl.config import make_train_config
+    from tcmrl.config import config_from_dict, make_train_config
 
     for v in ("full", "no-cm", "no-cycl", "only-inv"):
-        assert variant_of(asdict(make_train_config("point-robot", variant=v))) == v
+        d = asdict(make_train_config("point-robot", variant=v))
+        assert config_from_dict(d, "c").variant == v
+        flat = {**{k: x for k, x in d.items() if k not in ("variant", "method_config")}, **d["method_config"]}
+        assert config_from_dict(flat, "c").variant == v
 
 
 @pytest.fixture(scope="module")
@@ -169,8 +174,9 @@ def test_report_names_config_differences_within_a_cell():
 
 
 def test_paper_table3_full_column_is_table2_tcmrl():
-    from tcmrl.config import VARIANTS
     from tcmrl.paper import table2_returns, table3_ablations
+
+    VARIANTS = get_method("tcmrl").variants
 
     t3 = table3_ablations()
     assert len(t3) == 8 * 2 * 9 and {v for _, _, v in t3} == set(VARIANTS)
@@ -190,16 +196,18 @@ def test_report_table3_beside_the_paper(tiny_sweep, tmp_path):
     shutil.copytree(tcmrl_runs[0], ablated)
     cfg_path = os.path.join(ablated, "config.json")
     cfg = json.load(open(cfg_path))
-    cfg["w_cm"] = 0.0
+    cfg["method_config"]["w_cm"] = 0.0
+    cfg["variant"] = "no-cm"
     json.dump(cfg, open(cfg_path, "w"))
     text = open(report([*tcmrl_runs, ablated], str(tmp_path / "rep"), tsne=False)).read()
-    assert "## Table 3" in text and "| OOD (paper) |" in text
+    assert "## Ablations of TCMRL (Table 3)" in text and "| OOD (paper) |" in text
     assert "| point-robot | no-cm | 1 |" in text and "-4.85 ± 0.12" in text  # the paper's w/o L_Cm cell
 
 
 def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():
-    from tcmrl.config import FAMILY_DEFAULTS
     from tcmrl.paper import table2_returns, table4_subtrajectory_length
+
+    tcmrl_k = get_method("tcmrl").family_defaults
 
     t4 = table4_subtrajectory_length()
     assert len(t4) == 8 * 2 * 7
@@ -207,5 +215,5 @@ def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():
     # Table 2 is TCMRL at each family's own K; ant-goal's Table 2 value is Table 4's K = 16 column,
     # while SPEC sets K = 32 there (docs/methods.md)
     for (family, split), v in t2.items():
-        k = 16 if family == "ant-goal" else FAMILY_DEFAULTS[family]["K"]
+        k = 16 if family == "ant-goal" else tcmrl_k[family]["K"]
         assert t4[(family, split, k)] == v, (family, split)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from tcmrl.config import LEGACY_VALUES, TrainConfig, load_config, make_train_config
+from tcmrl.config import LEGACY_VALUES, load_config, make_train_config
 from tcmrl.errors import ConfigError
 from tcmrl.nets import ContextEncoder
 from tcmrl.rl import ActorCritic
@@ -145,19 +145,27 @@ def test_encoder_output_bounded_and_sizes_configurable():
 def test_defaults_per_method_and_legacy_configs(tmp_path):
     focal = make_train_config("point-robot", "focal")
     tc = make_train_config("point-robot", "tcmrl")
-    assert (focal.dm_form, focal.w_dm) == ("code", 10.0)
-    assert (tc.dm_form, tc.dm_agg, tc.w_dm) == ("paper", "separate", 1.0)
-    assert make_train_config("point-robot", "focal", w_dm=2.0).w_dm == 2.0  # overrides win
-    # a config.json saved before these fields existed keeps the behaviour it was trained with
-    raw = json.loads(TrainConfig().to_json())
-    for k in LEGACY_VALUES:
-        raw.pop(k)
+    assert (focal.m.dm_form, focal.m.w_dm) == ("code", 10.0)
+    assert (tc.m.dm_form, tc.m.dm_agg, tc.m.w_dm) == ("paper", "separate", 1.0)
+    assert make_train_config("point-robot", "focal", w_dm=2.0).m.w_dm == 2.0  # overrides win
+    # a flat config.json of sessions 1-4 (no method block, no variant), saved before these fields existed,
+    # keeps the behaviour it was trained with, and its variant is recovered from its switches
+    new = json.loads(make_train_config("point-robot", "tcmrl", variant="no-cycl").to_json())
+    block = new.pop("method_config")
+    raw = {k: v for k, v in {**new, **block}.items() if k not in LEGACY_VALUES}
+    raw.pop("variant")
     raw["alpha_lr"] = 1e-3
     path = tmp_path / "config.json"
     path.write_text(json.dumps(raw))
     old = load_config(str(path))
-    assert (old.alpha_optim, old.divergence, old.enc_out, old.dm_agg, old.dual_fresh_samples) == (
+    assert (old.alpha_optim, old.divergence, old.enc_out, old.m.dm_agg, old.dual_fresh_samples) == (
         "adam", "kl-exp", "linear", "pooled", False)
+    assert old.variant == "no-cycl" and old.m.w_cycl == 0.0 and old.m.K == 16
+    # a flat FOCAL config held TCMRL's fields too: they are dropped, not refused
+    raw.update(method="focal", w_cycl=1.0)
+    path.write_text(json.dumps(raw))
+    old = load_config(str(path))
+    assert old.method == "focal" and old.variant == "full" and not hasattr(old.m, "K")
     assert np.isclose(old.alpha_lr, 1e-3)
 
 

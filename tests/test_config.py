@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from tcmrl.config import TrainConfig, coerce, load_config, make_train_config
+from tcmrl.config import coerce, load_config, make_train_config
 from tcmrl.data import make_config
 from tcmrl.errors import ConfigError
 
@@ -35,11 +35,13 @@ def test_coerce_refuses(kind, value):
 
 
 def test_overrides_are_typed_everywhere(tmp_path):
-    from tcmrl.config import coerce_fields
+    from tcmrl.config import split_fields
+    from tcmrl.methods import get_method
 
-    over = coerce_fields(TrainConfig, {"use_for": "False", "K": "8", "lr": "1e-3"}, "--set", text=True)
-    cfg = make_train_config("point-robot", "tcmrl", **over)
-    assert cfg.use_for is False and cfg.K == 8 and cfg.lr == 1e-3  # --set use_for=False turns the term off
+    train, meth = split_fields(get_method("tcmrl"), {"use_for": "False", "K": "8", "lr": "1e-3"}, "--set", text=True)
+    assert train == {"lr": 1e-3} and meth == {"use_for": False, "K": 8}  # one namespace, split by owner
+    cfg = make_train_config("point-robot", "tcmrl", **train, **meth)
+    assert cfg.m.use_for is False and cfg.m.K == 8 and cfg.lr == 1e-3  # --set use_for=False turns the term off
     for bad in ({"K": "8"}, {"hidden": 1.5}, {"gamma": [1]}, {"meta_batch": None}, {"use_inv": "maybe"}):
         with pytest.raises(ConfigError, match=f"train config field '{next(iter(bad))}' must be"):
             make_train_config("point-robot", "tcmrl", **bad)
@@ -48,7 +50,7 @@ def test_overrides_are_typed_everywhere(tmp_path):
     with pytest.raises(ConfigError, match="collect config field 'n_traj' must be int"):
         make_config("point-robot", "quick", n_traj=2.5)
     # a saved config.json with a wrong-typed field is refused, naming the file and the field
-    raw = json.loads(TrainConfig().to_json())
+    raw = json.loads(make_train_config("point-robot").to_json())
     raw["hidden"] = "256"
     path = tmp_path / "config.json"
     path.write_text(json.dumps(raw))

@@ -332,6 +332,17 @@ def test_rollout_blocks_bound_the_envs_and_keep_every_trajectory(tmp_path):
     assert not np.array_equal(whole.trajectories["actions"], blocks.trajectories["actions"])
 
 
+def test_per_task_rollout_blocks_round_to_whole_repeats(tmp_path):
+    # per-task agents act as one ensemble over the chunk's tasks: 70 envs round down to 50 (two repeats of the
+    # chunk's 25 tasks) and 7 grow to one repeat (25), instead of failing mid-collection
+    kw = dict(total_steps=60, random_steps=30, update_after=20, checkpoint_every=30, keep_from=60, keep_to=60,
+              n_traj=3, hidden=8, batch_size=4, tasks_per_chunk=25)
+    for envs in (70, 7):
+        ds = load(collect("point-robot", "quick", out_dir=str(tmp_path / str(envs)), progress=False,
+                          rollout_envs=envs, **kw))
+        assert ds.n_trajectories == 300
+
+
 def test_streamed_save_equals_save_and_validates_each_part(tmp_path, quick_file):
     from tcmrl.data.collect import _save_part
     from tcmrl.data.storage import save_streamed

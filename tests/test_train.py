@@ -32,7 +32,8 @@ def test_every_method_trains_and_checkpoints(method, data_file, tmp_path):
     assert all(np.isfinite(v) for v in logs.values())
     assert any(not torch.equal(before[k], v) for k, v in tr.encoder.state_dict().items())  # encoder learns
     # every trainable parameter is in an optimiser (the rlkit forks left W out of theirs)
-    in_opt = {id(p) for o in (tr.opt, tr.opt_dual, tr.opt_alpha) for g in o.param_groups for p in g["params"]}
+    own = [o for o in vars(tr.method).values() if hasattr(o, "param_groups")]  # a method's own optimisers (E6)
+    in_opt = {id(p) for o in (tr.opt, tr.opt_dual, tr.opt_alpha, *own) for g in o.param_groups for p in g["params"]}
     for mod in (tr.encoder, tr.method, tr.ac):
         for name, p in mod.named_parameters():
             if p.requires_grad:
@@ -64,7 +65,9 @@ def test_tcmrl_logs_label_case_frequencies(data_file, tmp_path):
 
 
 def test_ablation_switches_remove_losses(data_file, tmp_path):
-    from tcmrl.config import VARIANTS
+    from tcmrl.methods import get_method
+
+    VARIANTS = get_method("tcmrl").variants
 
     for variant, missing in [("no-cm", {"L_Cm"}), ("no-cycl", {"L_For", "L_Back", "L_Inv"})]:
         cfg = make_train_config("point-robot", "tcmrl", preset="tiny", variant=variant, data=data_file)

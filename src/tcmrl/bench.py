@@ -24,6 +24,8 @@ import time
 
 import torch
 
+from tcmrl.methods import FLAGSHIP, METHODS, REFERENCE
+
 CACHE = os.environ.get("TCMRL_BENCH_DATA", os.path.join(os.path.expanduser("~"), ".cache", "tcmrl", "bench"))
 
 
@@ -101,20 +103,21 @@ def _worker(spec: dict) -> dict:
     return out
 
 
+_M, _R = FLAGSHIP, REFERENCE  # the paper's method and the baseline it is compared against (tcmrl.methods)
 BENCH_CONFIGS = {
-    # name: (family, method, preset, overrides)
-    "point-paper": ("point-robot", "tcmrl", "", {}),
-    "point-paper-focal": ("point-robot", "focal", "", {}),
-    "point-peer-equivalent": ("point-robot", "tcmrl", "peer-equivalent", {}),
-    "cheetah-paper": ("cheetah-vel", "tcmrl", "", {}),
-    "cheetah-paper-focal": ("cheetah-vel", "focal", "", {}),
+    # name: (family, method, preset, overrides); "-focal": the reference baseline
+    "point-paper": ("point-robot", _M, "", {}),
+    "point-paper-focal": ("point-robot", _R, "", {}),
+    "point-peer-equivalent": ("point-robot", _M, "peer-equivalent", {}),
+    "cheetah-paper": ("cheetah-vel", _M, "", {}),
+    "cheetah-paper-focal": ("cheetah-vel", _R, "", {}),
     # glibc's mmap threshold pinned at 16 MiB (less peak RSS, slower; TrainConfig.malloc_mmap_threshold_mib)
-    "point-peer-equivalent-pin16": ("point-robot", "tcmrl", "peer-equivalent", {"malloc_mmap_threshold_mib": 16}),
+    "point-peer-equivalent-pin16": ("point-robot", _M, "peer-equivalent", {"malloc_mmap_threshold_mib": 16}),
     # the same with float32 matmuls on the CPU's bf16 units (TrainConfig.matmul_precision, opt-in)
-    "point-paper-bf16": ("point-robot", "tcmrl", "", {"matmul_precision": "bf16"}),
-    "point-peer-equivalent-bf16": ("point-robot", "tcmrl", "peer-equivalent", {"matmul_precision": "bf16"}),
-    "cheetah-paper-bf16": ("cheetah-vel", "tcmrl", "", {"matmul_precision": "bf16"}),
-    "cheetah-paper-focal-bf16": ("cheetah-vel", "focal", "", {"matmul_precision": "bf16"}),
+    "point-paper-bf16": ("point-robot", _M, "", {"matmul_precision": "bf16"}),
+    "point-peer-equivalent-bf16": ("point-robot", _M, "peer-equivalent", {"matmul_precision": "bf16"}),
+    "cheetah-paper-bf16": ("cheetah-vel", _M, "", {"matmul_precision": "bf16"}),
+    "cheetah-paper-focal-bf16": ("cheetah-vel", _R, "", {"matmul_precision": "bf16"}),
 }
 
 
@@ -164,18 +167,19 @@ def alternating_step_times(family: str, trainers: dict[str, tuple[str, dict]], s
 
 def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None,
                    precision: str = "ieee") -> dict:
-    """TCMRL's step time over FOCAL's at the same config (``alternating_step_times``)."""
+    """The flagship's step time over the reference baseline's at the same config (``alternating_step_times``)."""
     torch.set_num_threads(threads)
     over = {"matmul_precision": precision}
-    best = alternating_step_times(family, {"tcmrl": ("tcmrl", over), "focal": ("focal", over)}, steps, rounds, data)
+    best = alternating_step_times(family, {_M: (_M, over), _R: (_R, over)}, steps, rounds, data)
     return {"family": family, "threads": threads, "matmul_precision": precision, "step_s": best,
-            "overhead": best["tcmrl"] / best["focal"] - 1}
+            "methods": [_M, _R], "overhead": best[_M] / best[_R] - 1}
 
 
 def format_overhead(res: dict) -> str:
-    b = res["step_s"]
-    return (f"{res['family']} ({res['matmul_precision']} matmuls): TCMRL {1e3 * b['tcmrl']:.1f} ms/step, "
-            f"FOCAL {1e3 * b['focal']:.1f} ms/step -> TCMRL costs {100 * res['overhead']:+.1f}% over FOCAL")
+    b, (m, r) = res["step_s"], res["methods"]
+    pm, pr = METHODS[m].paper_name, METHODS[r].paper_name
+    return (f"{res['family']} ({res['matmul_precision']} matmuls): {pm} {1e3 * b[m]:.1f} ms/step, "
+            f"{pr} {1e3 * b[r]:.1f} ms/step -> {pm} costs {100 * res['overhead']:+.1f}% over {pr}")
 
 
 def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all")) -> dict:
@@ -186,7 +190,7 @@ def bench_eval(family: str, threads: int, data: str | None = None, splits=("test
     from tcmrl.train import Trainer
 
     torch.set_num_threads(threads)
-    cfg = make_train_config(family, "tcmrl", data=bench_data(family, data), eval_every=0)
+    cfg = make_train_config(family, _M, data=bench_data(family, data), eval_every=0)
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d)
     fam = tr.family
@@ -194,11 +198,11 @@ def bench_eval(family: str, threads: int, data: str | None = None, splits=("test
     for split in splits:
         ids = fam.test_tasks if split == "test" else list(range(fam.n_tasks))
         t = time.perf_counter()
-        meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps)
+        meta_test(tr.agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps)
         batched = time.perf_counter() - t
         t = time.perf_counter()
         for i in ids:
-            meta_test(tr.encoder, tr.ac, fam, [i], cfg.adapt_episodes, cfg.explore_steps)
+            meta_test(tr.agent, fam, [i], cfg.adapt_episodes, cfg.explore_steps)
         loop = time.perf_counter() - t
         out[split] = {"tasks": len(ids), "batched_s": batched, "per_task_loop_s": loop, "speedup": loop / batched}
     return out

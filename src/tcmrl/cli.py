@@ -70,6 +70,8 @@ def _parse_overrides(items: list[str] | None, reserved: tuple[str, ...], cls=Non
         k, v = item.split("=", 1)
         out[k.strip()] = v
     reject_reserved(out, reserved, "--set")
+    if cls is False:  # left as strings: the config parses them once it knows the method's fields
+        return out
     if cls is None:
         from tcmrl.config import TrainConfig as cls
     from tcmrl.config import coerce_fields
@@ -122,31 +124,72 @@ def cmd_data(args) -> int:
     return 0
 
 
-ABLATION_FLAGS = {"no_cm": "no-cm", "no_cycl": "no-cycl", "no_for": "no-for", "no_back": "no-back",
-                  "no_inv": "no-inv", "only_for": "only-for", "only_back": "only-back", "only_inv": "only-inv"}
+def _variant_flags() -> dict[str, str]:
+    """``--<variant>`` shortcuts for every registered method's named variants (TCMRL: --no-cm, ...)."""
+    from tcmrl.methods import METHODS
+
+    names = sorted({v for cls in METHODS.values() for v in cls.variants if v != "full"})
+    return {v.replace("-", "_"): v for v in names}
+
+
+def method_fields_help(method: str) -> str:
+    """The fields of ``method`` with their defaults (``tcmrl train --method X --help``)."""
+    import dataclasses
+
+    from tcmrl.methods import METHODS
+
+    cls = METHODS.get(method)
+    if cls is None:
+        return f"unknown method '{method}' (registered: {', '.join(sorted(METHODS))})"
+    fields = ", ".join(f"{f.name}={f.default!r}" for f in dataclasses.fields(cls.Config)) or "none"
+    fam = "; ".join(f"{f}: {d}" for f, d in cls.family_defaults.items()) or "none"
+    return (f"method '{method}' ({cls.paper_name}): fields (set with --set KEY=VALUE) {fields}. Defaults "
+            f"over the backbone's: {cls.defaults or 'none'}. Per family: {fam}. Variants: {', '.join(cls.variants)}.")
 
 
 def cmd_train(args) -> int:
-    from tcmrl.config import make_train_config
+    from tcmrl.config import load_config, make_train_config, with_overrides
     from tcmrl.train import Trainer
 
-    overrides = _parse_overrides(args.set, ("family", "method", "preset", "variant", "data"))
     variant = args.variant
-    for flag, name in ABLATION_FLAGS.items():
+    for flag, name in _variant_flags().items():
         if getattr(args, flag):
-            if variant != "full":
-                raise TcmrlError(f"--{name} and --variant {variant}: choose one ablation")
+            if variant not in ("full", name):
+                raise TcmrlError(f"--{name} and --variant {variant}: choose one variant")
             variant = name
-    for k in ("steps", "seed", "K"):
+    items = _parse_overrides(args.set, ("family", "method", "preset", "variant", "data"), cls=False)
+    for k in ("steps", "seed"):
         if getattr(args, k) is not None:
-            overrides[k] = getattr(args, k)
-    cfg = make_train_config(args.family, args.method, preset=args.preset or "", variant=variant, data=args.data,
-                            **overrides)
+            items[k] = str(getattr(args, k))
+    if args.config:  # rerun or modify a saved run: its config, then --set (and --data, --steps, --seed)
+        if args.method or args.family or args.preset or variant != "full":
+            raise TcmrlError("--config: the method, family, preset and variant come from the file (start a new "
+                             "run without --config to change them)")
+        if args.data:
+            items["data"] = args.data
+        cfg = with_overrides(load_config(args.config), items, "--set", text=True)
+    else:
+        for k in ("family", "data"):
+            if not getattr(args, k):
+                raise TcmrlError(f"--{k} is required (or --config FILE of a saved run)")
+        cfg = make_train_config(args.family, args.method or _default_method(), preset=args.preset or "",
+                                variant=variant, data=args.data, text_overrides=items)
+    if args.print_config:
+        print(cfg.to_json())
+        return 0
+    if not args.out:
+        raise TcmrlError("--out is required")
     trainer = Trainer(cfg, args.out, resume=args.resume)
     summary = trainer.fit(progress=not args.quiet)
-    print(f"trained {cfg.method} on {cfg.family} ({variant}) to step {summary['step']}: "
+    print(f"trained {cfg.method} on {cfg.family} ({cfg.variant}) to step {summary['step']}: "
           f"{summary['steps_per_s']:.2f} steps/s; run directory {args.out}")
     return 0
+
+
+def _default_method() -> str:
+    from tcmrl.methods import DEFAULT_METHOD
+
+    return DEFAULT_METHOD
 
 
 def cmd_evaluate(args) -> int:
@@ -220,7 +263,18 @@ def cmd_landscape(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _method_in(argv: list[str] | None) -> str | None:
+    """The value of --method in ``argv`` (so that ``train --method X --help`` describes X)."""
+    argv = sys.argv[1:] if argv is None else argv
+    for i, a in enumerate(argv):
+        if a == "--method" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--method="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="tcmrl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=_version())
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -258,19 +312,25 @@ def build_parser() -> argparse.ArgumentParser:
     dm.add_argument("--task", type=int, action="append", help="only this task id (repeatable)")
     d.set_defaults(func=cmd_data)
 
-    t = sub.add_parser("train", help="meta-train a method on an offline dataset (resumable)")
-    t.add_argument("--family", required=True)
-    t.add_argument("--method", default="tcmrl", help="tcmrl | focal")
-    t.add_argument("--data", required=True, help="dataset file from tcmrl collect")
-    t.add_argument("--out", required=True, help="run directory")
+    from tcmrl.methods import DEFAULT_METHOD, METHODS
+
+    method = _method_in(argv) or DEFAULT_METHOD
+    t = sub.add_parser("train", help="meta-train a method on an offline dataset (resumable)",
+                       epilog=method_fields_help(method))
+    t.add_argument("--family")
+    t.add_argument("--method", help=f"{' | '.join(sorted(METHODS))} (default {DEFAULT_METHOD}); "
+                   "--method X --help lists X's fields")
+    t.add_argument("--data", help="dataset file from tcmrl collect")
+    t.add_argument("--out", help="run directory")
+    t.add_argument("--config", help="a saved run's config.json: train it again (to --out), with --set changes")
+    t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
     t.add_argument("--steps", type=int, help="gradient steps (default: the family's paper budget)")
     t.add_argument("--seed", type=int)
-    t.add_argument("--K", type=int, help="subtrajectory length of L_Cycl")
-    t.add_argument("--preset", help="peer-equivalent | tiny")
-    t.add_argument("--variant", default="full", help="ablation by name (full, no-cm, no-cycl, no-for, ...)")
-    for flag, name in ABLATION_FLAGS.items():
-        t.add_argument(f"--{name}", dest=flag, action="store_true", help=f"ablation '{name}' (Table 3)")
-    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig field")
+    t.add_argument("--preset", help="peer-equivalent | quick | tiny")
+    t.add_argument("--variant", default="full", help="the method's variant by name (TCMRL: no-cm, no-cycl, ...)")
+    for flag, name in _variant_flags().items():
+        t.add_argument(f"--{name}", dest=flag, action="store_true", help=f"--variant {name}")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig or method field")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
@@ -289,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--warmup", type=int, default=3)
     bt.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
     bt.add_argument("--json", action="store_true")
-    bo = bsub.add_parser("overhead", help="TCMRL's step time over FOCAL's (alternating blocks, one process)")
+    bo = bsub.add_parser("overhead", help="the flagship method's step time over the reference baseline's "
+                         "(alternating blocks, one process)")
     bo.add_argument("--family", default="point-robot")
     bo.add_argument("--data", help="dataset file (default: a cached quick collection)")
     bo.add_argument("--steps", type=int, default=20, help="steps per block")
@@ -344,7 +405,7 @@ _LATER_COMMANDS: list = []  # hook for plug-in subcommands: callables taking the
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -14,6 +14,7 @@ import typing
 from dataclasses import dataclass
 
 from tcmrl.errors import ConfigError
+from tcmrl.methods.base import DEFAULT_METHOD
 
 MATMUL_PRECISIONS = ("ieee", "bf16")  # TrainConfig.matmul_precision (tcmrl.nets.matmul_precision)
 # Choices of the string-valued fields (checked by ``check``).
@@ -22,8 +23,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "alpha_optim": ("sgd", "adam"),
     "divergence": ("kl", "kl-exp"),
     "enc_out": ("tanh", "linear"),
-    "dm_form": ("paper", "code"),
-    "dm_agg": ("separate", "pooled"),
+    "enc_noise": ("none", "learned_var"),
+    "backbone": ("brac_sac",),
 }
 
 
@@ -31,7 +32,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
 class TrainConfig:
     # -- what -------------------------------------------------------------------------------
     family: str = "point-robot"
-    method: str = "tcmrl"  # registered name: tcmrl | focal
+    method: str = DEFAULT_METHOD  # registered name (tcmrl.methods.METHODS)
+    variant: str = "full"  # one of the method's named variants (TCMRL: Table 3's ablations)
     data: str = ""  # dataset file (tcmrl collect)
     seed: int = 0
     steps: int = 50_000  # gradient steps (paper: 50k point robot, 40k cheetah, 100k most, 200k ant)
@@ -49,7 +51,11 @@ class TrainConfig:
     enc_hidden: int = 0  # context encoder width; 0 = ``hidden`` (the reference: 200)
     enc_layers: int = 0  # context encoder hidden layers; 0 = ``n_hidden`` (the reference: 3)
     enc_out: str = "tanh"  # "tanh": bounded contexts, as the whole lineage (SPEC §7); "linear": sessions 1-3
+    # "learned_var": c^t = out(mu + sigma * eps) in training, sigma^2 = clamp(exp(l), 0.1, 10) with one learned
+    # l per latent dim (UNICORN, BASELINES.md E1); eps = 0 when inferring contexts for acting
+    enc_noise: str = "none"
     # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
+    backbone: str = "brac_sac"  # tcmrl.rl.BACKBONES
     lr: float = 3e-4
     gamma: float = 0.99
     reward_scale: float = 5.0
@@ -72,28 +78,6 @@ class TrainConfig:
     dual_lr: float = 1e-4
     dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
     train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not
-    # -- context objectives (SPEC §4) ------------------------------------------------------
-    w_r: float = 1.0
-    w_s: float = 1.0
-    w_dm: float = 1.0  # FOCAL's distance-metric loss (Eq. 20)
-    w_cm: float = 1.0  # characteristic metric (Eq. 5-9)
-    w_cycl: float = 1.0  # cyclic interrelation (Eq. 10-15)
-    use_for: bool = True
-    use_back: bool = True
-    use_inv: bool = True
-    K: int = 16  # subtrajectory length of L_Cycl (Table 4)
-    est_steps: int = 64  # L_r/L_s on this many random steps of each sequence (0 = all; point robots: all 20)
-    cycl_windows: int = 64  # L_Cycl on this many random window starts per step (0 = all T-K+1)
-    cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
-    cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
-    cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
-    dm_zeta: float = 1.0
-    dm_eps: float = 0.1
-    # L_Dm: "paper" = Eq. 20 per pair; "code" = FOCAL's code form (L_FOCAL^code, BASELINES.md; FOCAL's default)
-    dm_form: str = "paper"
-    # "separate": mean over same-task pairs + mean over different-task pairs (FOCAL's code, SPEC §7);
-    # "pooled": one mean over all pairs (sessions 1-3). The "code" form is always separate.
-    dm_agg: str = "separate"
     # -- meta-testing (Algorithm 2, SPEC §5) -------------------------------------------------
     eval_every: int = 5_000  # gradient steps between evaluations during training (0 = never)
     adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
@@ -106,32 +90,35 @@ class TrainConfig:
     malloc_mmap_threshold_mib: int = 0  # glibc: pin the mmap threshold at this many MiB (train.pin_mmap_threshold;
     # 16: 0.02-0.04 GiB less peak RSS, speed -12% to +6% as measured, docs/results.md); 0 = glibc default
 
+    # -- the method's own fields (its Config dataclass; config.json's "method_config" block) ---------
+    method_config: typing.Any = None
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=1, sort_keys=True)
 
+    @property
+    def m(self):
+        """The method's config (shorthand for ``method_config``)."""
+        return self.method_config
 
-# Per-family defaults (SPEC §3; K from the paper's Appendix H.2; steps from H.2).
+
+# Per-family defaults of the backbone (SPEC §3; steps from the paper's H.2). A method's own per-family
+# defaults (TCMRL's K, ...) live with the method: ``ContextMethod.family_defaults`` in ``methods/``.
 FAMILY_DEFAULTS: dict[str, dict] = {
-    "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=16, steps=50_000),
-    "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
-    "sparse-point-robot-pearl": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
-    "point-robot-wind": dict(gamma=0.9, reward_scale=100.0, brac=False, K=32, steps=100_000),
-    "cheetah-vel": dict(alpha_init=50.0, alpha_max=2000.0, K=32, steps=40_000),
-    "hopper-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=64, steps=100_000),
-    "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, K=8, latent=40, steps=100_000),
-    "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, K=32, steps=200_000),
-    "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, K=4, steps=100_000),
-}
-
-# Per-method defaults, applied after FAMILY_DEFAULTS: FOCAL runs in its own code's form with the
-# lineage's weight 10 (CSRO / IDAQ / ER-TRL w_FOCAL, BASELINES.md §10; SPEC §7).
-METHOD_DEFAULTS: dict[str, dict] = {
-    "tcmrl": {},
-    "focal": dict(dm_form="code", w_dm=10.0),
+    "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=50_000),
+    "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
+    "sparse-point-robot-pearl": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
+    "point-robot-wind": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
+    "cheetah-vel": dict(alpha_init=50.0, alpha_max=2000.0, steps=40_000),
+    "hopper-rand-params": dict(alpha_init=50.0, alpha_max=1e4, steps=100_000),
+    "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, latent=40, steps=100_000),
+    "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, steps=200_000),
+    "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
 }
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
 # the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).
+# Method fields are included: a config.json of sessions 1-4 is flat (no "method_config" block).
 LEGACY_VALUES: dict[str, object] = {
     "alpha_optim": "adam", "divergence": "kl-exp", "dual_penalty": 0.0, "dual_fresh_samples": False,
     "enc_hidden": 0, "enc_layers": 0, "enc_out": "linear", "dm_form": "paper", "dm_agg": "pooled",
@@ -141,6 +128,8 @@ LEGACY_VALUES: dict[str, object] = {
 # its point-robot defaults (meta-batch 16, 256 RL and ~1024 context transitions per task (2 sequences
 # of 26 chained 20-step trajectories = 1040; one context per sequence, as the public code has one per task), 3x256
 # nets, latent 20, a dual critic trained 3x per step although BRAC is off), for speed comparisons.
+# A preset key that is a field of neither TrainConfig nor the chosen method is skipped (``cm_anchor``
+# is TCMRL's).
 PRESETS: dict[str, dict] = {
     "peer-equivalent": dict(meta_batch=16, rl_batch=256, ctx_len=0, n_ctx_traj=2, ctx_concat=26, hidden=256, n_hidden=3,
                             latent=20, dual_iters=3, train_dual_without_brac=True),
@@ -148,21 +137,9 @@ PRESETS: dict[str, dict] = {
     # small nets, reward scale 5, lr 1e-3 and tau 0.05 so that Q converges in ~1k steps.
     "quick": dict(steps=4000, hidden=64, n_hidden=2, rl_batch=128, reward_scale=5.0, lr=1e-3, tau=0.05,
                   eval_every=0, log_every=250, checkpoint_every=500),
-    "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, cm_anchor=8, eval_every=0,
+    "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, enc_hidden=0, enc_layers=0, cm_anchor=8,
+                 eval_every=0,
                  log_every=10, checkpoint_every=50),
-}
-
-# Ablations of Table 3 as named variants (config switches).
-VARIANTS: dict[str, dict] = {
-    "full": {},
-    "no-cm": dict(w_cm=0.0),
-    "no-cycl": dict(w_cycl=0.0),
-    "no-for": dict(use_for=False),
-    "no-back": dict(use_back=False),
-    "no-inv": dict(use_inv=False),
-    "only-for": dict(use_back=False, use_inv=False),
-    "only-back": dict(use_for=False, use_inv=False),
-    "only-inv": dict(use_for=False, use_back=False),
 }
 
 
@@ -230,25 +207,76 @@ def coerce_fields(cls, values: dict, where: str, reserved: tuple[str, ...] = (),
     return out
 
 
-def make_train_config(family: str, method: str = "tcmrl", preset: str = "", variant: str = "full",
-                      **overrides) -> TrainConfig:
+TRAIN_ONLY = ("family", "method", "variant", "preset", "method_config")  # set by their own arguments
+
+
+def split_fields(method_cls, values: dict, where: str, text: bool = False, lenient: bool = False
+                 ) -> tuple[dict, dict]:
+    """Typed (TrainConfig fields, method fields) from one flat dict of overrides (``--set``, a grid, a
+    preset); a key of neither is a ConfigError naming it (``lenient``: skipped)."""
+    train_keys = {f.name for f in dataclasses.fields(TrainConfig)} - set(TRAIN_ONLY)
+    own = method_cls.field_names()
+    reject_reserved(values, TRAIN_ONLY, where)
+    bad = sorted(set(values) - train_keys - own)
+    if bad and not lenient:
+        raise ConfigError(f"{where}: unknown field '{bad[0]}' (not a TrainConfig field, nor one of method "
+                          f"'{method_cls.name}': {', '.join(sorted(own)) or 'it has none'})")
+    train = coerce_fields(TrainConfig, {k: v for k, v in values.items() if k in train_keys}, where, text=text)
+    meth = coerce_fields(method_cls.Config, {k: v for k, v in values.items() if k in own}, where, text=text)
+    return train, meth
+
+
+def make_train_config(family: str, method: str = DEFAULT_METHOD, preset: str = "", variant: str = "full",
+                      text_overrides: dict | None = None, **overrides) -> TrainConfig:
+    """Dataclass defaults <- FAMILY_DEFAULTS[family] <- the method's defaults and family_defaults <-
+    PRESETS[preset] <- the method's variant <- ``overrides`` (TrainConfig and method fields, one namespace)
+    <- ``text_overrides`` (strings parsed by each field's type: ``--set key=value``)."""
+    from tcmrl.methods import get_method
+
     if family not in FAMILY_DEFAULTS:
         raise ConfigError(f"unknown family '{family}' (choose from {', '.join(FAMILY_DEFAULTS)})")
     if preset and preset not in PRESETS:
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
-    if variant not in VARIANTS:
-        raise ConfigError(f"unknown variant '{variant}' (choose from {', '.join(VARIANTS)})")
-    overrides = coerce_fields(TrainConfig, overrides, "train config", reserved=("family", "method", "preset"))
-    values = {**FAMILY_DEFAULTS[family], **METHOD_DEFAULTS.get(method, {}), **(PRESETS[preset] if preset else {}),
-              **VARIANTS[variant], **overrides}
-    cfg = TrainConfig(family=family, method=method, preset=preset, **values)
+    cls = get_method(method)
+    if variant not in cls.variants:
+        raise ConfigError(f"unknown variant '{variant}' of method '{method}' (choose from {', '.join(cls.variants)})")
+    train, meth = {}, {}
+    for where, values, lenient in (("family defaults", FAMILY_DEFAULTS[family], False),
+                                   (f"method '{method}' defaults", cls.resolved_defaults(family), False),
+                                   (f"preset '{preset}'", PRESETS.get(preset, {}), True),
+                                   (f"variant '{variant}'", cls.variants[variant], False),
+                                   ("train config", overrides, False), ("--set", text_overrides or {}, False)):
+        t, m = split_fields(cls, values, where, text=where == "--set", lenient=lenient)
+        train.update(t)
+        meth.update(m)
+    cfg = TrainConfig(family=family, method=method, variant=variant, preset=preset, **train,
+                      method_config=cls.Config(**meth))
     check(cfg)
     return cfg
 
 
+def with_overrides(cfg: TrainConfig, overrides: dict, where: str, text: bool = False) -> TrainConfig:
+    """``cfg`` with typed overrides of TrainConfig or method fields (``tcmrl train --config FILE --set``)."""
+    from tcmrl.methods import get_method
+
+    train, meth = split_fields(get_method(cfg.method), overrides, where, text=text)
+    out = dataclasses.replace(cfg, **train, method_config=dataclasses.replace(cfg.method_config, **meth))
+    check(out)
+    return out
+
+
 def check(cfg: TrainConfig) -> None:
-    if cfg.K < 2:
-        raise ConfigError(f"config field 'K' must be >= 2, got {cfg.K}")
+    from tcmrl.methods import get_method
+
+    cls = get_method(cfg.method)
+    if not isinstance(cfg.method_config, cls.Config):
+        raise ConfigError(f"config field 'method_config' must be a {cls.Config.__name__} for method '{cfg.method}'")
+    if cfg.variant not in cls.variants:
+        raise ConfigError(f"config field 'variant' = {cfg.variant!r} is not a variant of method '{cfg.method}' "
+                          f"({', '.join(cls.variants)})")
+    check_method = getattr(cfg.method_config, "check", None)
+    if check_method is not None:
+        check_method()
     for k, options in CHOICES.items():
         if getattr(cfg, k) not in options:
             raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")
@@ -277,8 +305,57 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
     return raw
 
 
-def load_config(path: str) -> TrainConfig:
-    raw = read_json_fields(path, {f.name for f in dataclasses.fields(TrainConfig)}, "config")
-    cfg = TrainConfig(**coerce_fields(TrainConfig, {**LEGACY_VALUES, **raw}, path))
+def _legacy_variant(cls, mcfg) -> str:
+    """The variant a flat (pre-seam) config was trained as: the first non-full variant whose switches all
+    hold, else "full"."""
+    base = cls.Config()
+    for name, changes in cls.variants.items():
+        own = {k: v for k, v in changes.items() if k in cls.field_names()}
+        if name != "full" and own and all(getattr(mcfg, k) == v for k, v in own.items()) and any(
+                getattr(base, k) != v for k, v in own.items()):
+            return name
+    return "full"
+
+
+def config_from_dict(raw: dict, where: str) -> TrainConfig:
+    """A TrainConfig from a saved config's JSON object. A flat config of sessions 1-4 (no "method_config")
+    is split by field: the method's fields go to its block, fields of other methods are dropped, and a
+    field missing from the file takes its legacy value (``LEGACY_VALUES``)."""
+    from tcmrl.methods import METHODS, get_method
+
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: the config must be a JSON object")
+    cls = get_method(coerce(str, raw.get("method", DEFAULT_METHOD), f"{where} field 'method'"))
+    train_keys = {f.name for f in dataclasses.fields(TrainConfig)}
+    raw = dict(raw)
+    block = raw.pop("method_config", None)
+    legacy = block is None
+    if legacy:
+        known = train_keys | set().union(*(m.field_names() for m in METHODS.values())) | set(LEGACY_VALUES)
+        bad = sorted(set(raw) - known)
+        if bad:
+            raise ConfigError(f"{where}: unknown config field(s) {bad}")
+        full = {**LEGACY_VALUES, **raw}
+        block = {k: v for k, v in full.items() if k in cls.field_names()}
+        raw = {k: v for k, v in full.items() if k in train_keys}
+    elif not isinstance(block, dict):
+        raise ConfigError(f"{where}: config field 'method_config' must be a JSON object")
+    bad = sorted(set(raw) - train_keys)
+    if bad:
+        raise ConfigError(f"{where}: unknown config field(s) {bad}")
+    mcfg = cls.Config(**coerce_fields(cls.Config, block, f"{where} method_config"))
+    if legacy and "variant" not in raw:
+        raw["variant"] = _legacy_variant(cls, mcfg)
+    cfg = TrainConfig(**coerce_fields(TrainConfig, raw, where), method_config=mcfg)
     check(cfg)
     return cfg
+
+
+def load_config(path: str) -> TrainConfig:
+    """The TrainConfig of a saved ``config.json`` (also the flat ones of sessions 1-4)."""
+    try:
+        with open(path) as fh:
+            raw = json.load(fh)
+    except (OSError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read the config file ({e})") from None
+    return config_from_dict(raw, path)

@@ -16,73 +16,66 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from tcmrl.context import RunningContext, encode, rollout_fields
 from tcmrl.rollout import run_episodes
 
 
-def _encode(encoder, traj, t=None):
-    sl = slice(None) if t is None else t
-    f = {k: torch.as_tensor(traj[k][:, sl]) for k in ("observations", "actions", "rewards", "next_observations")}
-    return encoder(f["observations"], f["actions"], f["rewards"][..., None], f["next_observations"])
-
-
 @torch.no_grad()
-def meta_test(encoder, ac, fam, task_ids, adapt_episodes: int = 2, explore_steps: int = -1, seed: int = 0) -> dict:
+def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int = -1, seed: int = 0) -> dict:
     """Online adaptation on ``task_ids`` (one batch). Returns per-task arrays (see module doc)."""
     task_ids = [int(i) for i in task_ids]
     n, H = len(task_ids), fam.horizon
     t_r = H if explore_steps < 0 else explore_steps
-    z = encoder.net[-1].out_features
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     venv = fam.make_vector_env(task_ids)
-    sum_c = torch.zeros(n, z)
-    count = torch.zeros(n)
+    running = RunningContext(agent.method, n, adapt_episodes * H + 1, agent.latent)
     ep_returns, ep_contexts, ep_lengths = [], [], []
     for e in range(adapt_episodes + 1):
         final = e == adapt_episodes
-        run_sum, run_cnt = torch.zeros(n, z), torch.zeros(n)
+        adapted = running.value()  # the final episode acts on every adaptation transition, unchanged
 
         def act(obs, t, traj):
-            if t > 0 and not final:  # add the previous step's transition to the running context
-                valid = torch.as_tensor(traj["mask"][:, t - 1]).float()
-                run_sum.add_(_encode(encoder, traj, t - 1) * valid[:, None])
-                run_cnt.add_(valid)
-            c = (sum_c + run_sum) / (count + run_cnt).clamp(min=1)[:, None]
-            a = ac.act(torch.cat([torch.as_tensor(obs), c], -1), deterministic=final, generator=gen).numpy()
-            if not final:
-                explore = (count + run_cnt).numpy() < t_r
-                a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
+            if final:
+                return agent.act(obs, adapted, deterministic=True, generator=gen).numpy()
+            if t > 0:  # add the previous step's transition to the running context
+                running.add(encode(agent.encoder, rollout_fields(traj, t - 1)), torch.as_tensor(traj["mask"][:, t - 1]))
+            a = agent.act(obs, running.value(), generator=gen).numpy()
+            explore = running.count().numpy() < t_r
+            a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
             return a
 
         traj = run_episodes(venv, act, H, seed=int(rng.integers(2**31)))
-        c_ep = _encode(encoder, traj)  # (n, H, z): the whole episode, once
-        m = torch.as_tensor(traj["mask"]).float()
-        ep_sum, ep_cnt = (c_ep * m[..., None]).sum(1), m.sum(1)
-        ep_contexts.append((ep_sum / ep_cnt.clamp(min=1)[:, None]).numpy())
+        c_ep = encode(agent.encoder, rollout_fields(traj))  # (n, H, z): the whole episode, once
+        m = torch.as_tensor(traj["mask"])
+        ep_contexts.append(agent.method.aggregate(c_ep, m, 1).numpy())
         ep_returns.append(traj["rewards"].sum(1))
         ep_lengths.append(traj["lengths"])
         if not final:
-            sum_c += ep_sum
-            count += ep_cnt
+            running.rollback()
+            running.extend(c_ep, m)
+            running.commit()
     venv.close()
     return {"task_ids": np.array(task_ids), "episode_returns": np.stack(ep_returns, 1),
             "final_return": ep_returns[-1], "episode_contexts": np.stack(ep_contexts, 1),
-            "adapted_context": (sum_c / count.clamp(min=1)[:, None]).numpy(),
-            "episode_lengths": np.stack(ep_lengths, 1)}
+            "adapted_context": running.value().numpy(), "episode_lengths": np.stack(ep_lengths, 1)}
+
+
+def _windows(data, rows, n_per_task: int, rng):
+    w = data.sample_windows(rows, n_per_task, None, rng)
+    return w, w.pop("mask")
 
 
 @torch.no_grad()
-def offline_context_test(encoder, ac, fam, task_ids, data, seed: int = 0) -> dict:
+def offline_context_test(agent, fam, task_ids, data, seed: int = 0) -> dict:
     """Context from one offline trajectory of each task (``data``: TaskData holding those tasks)."""
     rows = np.searchsorted(data.task_ids, task_ids)
     assert np.all(data.task_ids[rows] == task_ids), "offline data lacks some of the tasks"
     rng = np.random.default_rng(seed)
-    w = data.sample_windows(rows, 1, None, rng)
-    c_t = encoder(w["obs"], w["act"], w["ctx_rew"], w["next_obs"])[:, 0]
-    c = encoder.aggregate(c_t, w["mask"][:, 0], 1)
+    w, mask = _windows(data, rows, 1, rng)
+    c = agent.context(w, mask, 2)[:, 0]
     venv = fam.make_vector_env([int(i) for i in task_ids])
-    traj = run_episodes(venv, lambda o, t, tr: ac.act(torch.cat([torch.as_tensor(o), c], -1), True).numpy(),
-                        fam.horizon, seed=seed)
+    traj = run_episodes(venv, lambda o, t, tr: agent.act(o, c, True).numpy(), fam.horizon, seed=seed)
     venv.close()
     return {"task_ids": np.asarray(task_ids), "final_return": traj["rewards"].sum(1), "context": c.numpy()}
 
@@ -96,15 +89,10 @@ def random_policy_return(fam, task_ids, seed: int = 0) -> np.ndarray:
     return traj["rewards"].sum(1)
 
 
-def offline_trajectory_contexts(encoder, data, n_per_task: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def offline_trajectory_contexts(agent, data, n_per_task: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Contexts of ``n_per_task`` random offline trajectories of every task in ``data``: (n_tasks, n, z)."""
-    rng = np.random.default_rng(seed)
-    rows = np.arange(data.n_tasks)
-    with torch.no_grad():
-        w = data.sample_windows(rows, n_per_task, None, rng)
-        c_t = encoder(w["obs"], w["act"], w["ctx_rew"], w["next_obs"])
-        c = encoder.aggregate(c_t, w["mask"], 2)
-    return data.task_ids, c.numpy()
+    w, mask = _windows(data, np.arange(data.n_tasks), n_per_task, np.random.default_rng(seed))
+    return data.task_ids, agent.context(w, mask, 2).numpy()
 
 
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
@@ -114,31 +102,31 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     Writes ``eval/results.json`` (returns, adaptation curves, random-policy floor, timings) and
     ``eval/contexts.npz`` (contexts of every rollout episode and of offline trajectories).
     """
-    import json
     import os
     import time
 
-    from tcmrl.config import load_config
-    from tcmrl.data import TaskData
+    from tcmrl.agent import Agent, read_split
+    from tcmrl.data import TaskData, load
+    from tcmrl.envs import get_family
+    from tcmrl.files import atomic_path, write_json
     from tcmrl.nets import matmul_precision
-    from tcmrl.train import Trainer
 
-    cfg = load_config(os.path.join(run_dir, "config.json"))
-    tr = Trainer(cfg, run_dir, resume=True)
-    fam = tr.family
+    agent = Agent.load(run_dir)
+    cfg = agent.cfg
+    fam = get_family(cfg.family, **read_split(run_dir, cfg))
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
     results = {"run": os.path.abspath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
-               "step": tr.step, "adapt_episodes": cfg.adapt_episodes,
+               "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
     arrays: dict[str, np.ndarray] = {}
-    all_data = TaskData.from_dataset(tr.dataset, "all")
+    all_data = TaskData.from_dataset(load(cfg.data, family=cfg.family), "all")
     with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
         for split in splits:
             ids = fam.test_tasks if split == "test" else fam.train_tasks
             tag = "ood" if split == "test" else "id"
             t0 = time.perf_counter()
-            res = meta_test(tr.encoder, tr.ac, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
+            res = meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
             dt = time.perf_counter() - t0
             rnd = random_policy_return(fam, ids, seed=seed)
             results[tag] = {"return": float(res["final_return"].mean()),
@@ -149,18 +137,14 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
             arrays[f"{tag}_episode_contexts"] = res["episode_contexts"]
             arrays[f"{tag}_episode_returns"] = res["episode_returns"]
             if offline:
-                off = offline_context_test(tr.encoder, tr.ac, fam, np.asarray(ids), all_data, seed=seed)
+                off = offline_context_test(agent, fam, np.asarray(ids), all_data, seed=seed)
                 results[tag]["offline_context_return"] = float(off["final_return"].mean())
-        ids, ctx = offline_trajectory_contexts(tr.encoder, all_data, n_offline_contexts, seed=seed)
+        ids, ctx = offline_trajectory_contexts(agent, all_data, n_offline_contexts, seed=seed)
         arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
     arrays["offline_is_test"] = np.isin(ids, fam.test_tasks)
     if fam.spec.task_scalar is not None:  # 1-D task summary (goal angle, velocity, ...) for colouring plots
         arrays["offline_task_scalar"] = np.array([fam.spec.task_scalar(fam.task_params(int(i))) for i in ids])
-    tmp = os.path.join(out_dir, f"contexts.tmp-{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, os.path.join(out_dir, "contexts.npz"))
-    tmp = os.path.join(out_dir, f"results.json.tmp-{os.getpid()}")
-    with open(tmp, "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(tmp, os.path.join(out_dir, "results.json"))
+    with atomic_path(os.path.join(out_dir, "contexts.npz")) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)  # a file object: np.savez would append ".npz" to a name
+    write_json(os.path.join(out_dir, "results.json"), results)
     return results

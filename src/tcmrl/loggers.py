@@ -11,6 +11,8 @@ import csv
 import json
 import os
 
+from tcmrl.files import atomic_open
+
 
 class JsonlLogger:
     def __init__(self, path: str, purge_after: int | None = None):
@@ -18,9 +20,8 @@ class JsonlLogger:
         if purge_after is not None and os.path.exists(path):
             with open(path) as fh:
                 keep = [line for line in fh if line.strip() and json.loads(line).get("step", 0) <= purge_after]
-            with open(path + ".tmp", "w") as fh:
+            with atomic_open(path) as fh:
                 fh.writelines(keep)
-            os.replace(path + ".tmp", path)
         self.fh = open(path, "a")
 
     def log(self, step: int, metrics: dict) -> None:
@@ -39,9 +40,8 @@ class CsvLogger:
             with open(path) as fh:
                 rows = [r for r in csv.reader(fh)]
             keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= purge_after] if rows else []
-            with open(path + ".tmp", "w", newline="") as fh:
+            with atomic_open(path, newline="") as fh:
                 csv.writer(fh).writerows(keep)
-            os.replace(path + ".tmp", path)
         new = not os.path.exists(path)
         self.fh = open(path, "a", newline="")
         self.w = csv.writer(self.fh)

@@ -114,28 +114,39 @@ def polyak_(target: nn.Module, source: nn.Module, tau: float) -> None:
 class ContextEncoder(nn.Module):
     """e(h^t): one MLP applied to every transition h^t = (s, a, r, s'), giving c^t (paper Eq. 1).
 
-    The context of a set of transitions is the (masked) mean of their c^t. ``out="tanh"`` bounds
-    every c^t to (-1, 1)^z, as every code base of the lineage does (SPEC §7); "linear" leaves it free.
+    ``out="tanh"`` bounds every c^t to (-1, 1)^z, as every code base of the lineage does (SPEC §7);
+    "linear" leaves it free. ``noise="learned_var"`` (UNICORN, BASELINES.md E1): with a ``generator``,
+    c^t = out(mu + sigma * eps), sigma^2 = clamp(exp(l), 0.1, 10), one learned l per latent dim (init 0);
+    without one (contexts for acting), eps = 0. Sets of transitions are aggregated by the method
+    (``ContextMethod.aggregate``; ``tcmrl.context``).
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh"):
+    def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh",
+                 noise: str = "none"):
         super().__init__()
         if out not in ("tanh", "linear"):
             raise ValueError(f"encoder output must be 'tanh' or 'linear', got {out!r}")
-        self.out = out
+        if noise not in ("none", "learned_var"):
+            raise ValueError(f"encoder noise must be 'none' or 'learned_var', got {noise!r}")
+        self.out, self.noise = out, noise
         self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden)
+        if noise == "learned_var":
+            self.log_var = nn.Parameter(torch.zeros(latent))
+
+    @property
+    def latent(self) -> int:
+        return self.net[-1].out_features
 
     @classmethod
     def from_config(cls, cfg, obs_dim: int, act_dim: int) -> ContextEncoder:
         return cls(obs_dim, act_dim, cfg.latent, cfg.enc_hidden or cfg.hidden, cfg.enc_layers or cfg.n_hidden,
-                   cfg.enc_out)
+                   cfg.enc_out, cfg.enc_noise)
 
-    def forward(self, obs, act, rew, next_obs) -> torch.Tensor:
+    def variance(self) -> torch.Tensor:
+        return self.log_var.exp().clamp(0.1, 10.0)
+
+    def forward(self, obs, act, rew, next_obs, generator: torch.Generator | None = None) -> torch.Tensor:
         c = self.net(torch.cat([obs, act, rew, next_obs], -1))
+        if self.noise == "learned_var" and generator is not None:
+            c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator)
         return torch.tanh(c) if self.out == "tanh" else c
-
-    @staticmethod
-    def aggregate(c_t: torch.Tensor, mask: torch.Tensor, dims) -> torch.Tensor:
-        """Masked mean of c^t over ``dims`` (mask is boolean, same leading shape as c_t)."""
-        m = mask.unsqueeze(-1).to(c_t.dtype)
-        return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)

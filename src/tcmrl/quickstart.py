@@ -11,7 +11,6 @@ the pipeline working, not the paper's numbers. See docs/results.md for those run
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -23,30 +22,28 @@ def _train_eval(args):
 
     torch.set_num_threads(1)
     from tcmrl.config import make_train_config
-    from tcmrl.evaluation import evaluate_run
-    from tcmrl.train import CHECKPOINT, Trainer
+    from tcmrl.train import train_and_evaluate
 
-    if not os.path.exists(os.path.join(run, "eval", "results.json")):
-        cfg = make_train_config("point-robot", method, preset="quick", data=data, seed=seed)
-        Trainer(cfg, run, resume=os.path.exists(os.path.join(run, CHECKPOINT))).fit(progress=False)
-        evaluate_run(run, offline=True)
-    with open(os.path.join(run, "eval", "results.json")) as fh:
-        return json.load(fh)
+    return train_and_evaluate(make_train_config("point-robot", method, preset="quick", data=data, seed=seed), run)
 
 
 def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
     from tcmrl.analysis.report import report
     from tcmrl.data import collect, load
     from tcmrl.data.info import format_summary, summary
+    from tcmrl.methods import METHODS
+
+    methods = [m for m, cls in METHODS.items() if cls.in_quickstart]
+    names = " and ".join(METHODS[m].paper_name for m in methods)
 
     t0 = time.time()
     say(f"[1/4] collecting the quick Point-Robot dataset into {out}/data (behaviour SAC per task) ...")
     data = collect("point-robot", "quick", out_dir=os.path.join(out, "data"), progress=True)
     say(format_summary(summary(load(data))))
-    say(f"[2/4] training TCMRL and FOCAL side by side (4,000 gradient steps each, 'quick' preset) ... "
+    say(f"[2/4] training {names} side by side (4,000 gradient steps each, 'quick' preset) ... "
         f"[{time.time() - t0:.0f} s]")
-    runs = {m: os.path.join(out, "runs", m) for m in ("tcmrl", "focal")}
-    with ProcessPoolExecutor(max_workers=2) as ex:
+    runs = {m: os.path.join(out, "runs", m) for m in methods}
+    with ProcessPoolExecutor(max_workers=min(2, len(runs))) as ex:
         results = dict(zip(runs, ex.map(_train_eval, [(m, data, r, seed) for m, r in runs.items()])))
     say(f"[3/4] meta-tested on 20 unseen test tasks and 80 training tasks [{time.time() - t0:.0f} s]")
     for m, r in results.items():

@@ -41,15 +41,21 @@ def load_grid(path: str) -> dict:
     reject_reserved(grid["overrides"], ("family", "method", "variant", "seed", "data", "steps", "preset"),
                     f"{path}: grid field 'overrides'")
     grid.setdefault("data", {})
+    from tcmrl.methods import get_method
+
+    for m in grid["methods"]:
+        get_method(m)  # an unknown method is refused before anything runs
     return grid
 
 
 def trials(grid: dict) -> list[dict]:
+    from tcmrl.methods import get_method
+
     out = []
     for family, method, variant, seed in itertools.product(grid["families"], grid["methods"], grid["variants"],
                                                            grid["seeds"]):
-        if method != "tcmrl" and variant != "full":
-            continue  # ablations are TCMRL's
+        if variant not in get_method(method).variants:
+            continue  # a variant is one method's (TCMRL's ablations)
         run = os.path.join(grid["out"], family, f"{method}-{variant}", f"seed{seed}")
         out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
                     "steps": grid.get("steps"), "data": grid["data"].get(family),
@@ -63,40 +69,17 @@ def run_trial(t: dict, threads: int = 1) -> str:
     import torch
 
     torch.set_num_threads(threads)
-    from tcmrl.config import load_config, make_train_config
+    from tcmrl.config import make_train_config
     from tcmrl.data import collect
-    from tcmrl.evaluation import evaluate_run
-    from tcmrl.train import CHECKPOINT, Trainer
+    from tcmrl.train import train_and_evaluate
 
-    done_at = _evaluated_at(t["run"])
-    if done_at >= 0 and done_at >= (t["steps"] or 0):
-        return t["run"]  # finished: trained to the requested steps and evaluated there
-    resume = os.path.exists(os.path.join(t["run"], CHECKPOINT))
-    if resume:  # an interrupted trial continues with the config it started with (defaults may have moved)
-        cfg = load_config(os.path.join(t["run"], "config.json"))
-        if t["steps"]:
-            cfg.steps = t["steps"]
-    else:
-        data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
-        over = dict(t["overrides"])
-        if t["steps"]:
-            over["steps"] = t["steps"]
-        cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
-    Trainer(cfg, t["run"], resume=resume).fit(progress=False)
-    evaluate_run(t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
+    data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
+    over = dict(t["overrides"])
+    if t["steps"]:
+        over["steps"] = t["steps"]
+    cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
+    train_and_evaluate(cfg, t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
-
-
-def _evaluated_at(run: str) -> int:
-    """The step at which ``run`` was last evaluated (-1: never). A run evaluated before its requested
-    steps (a look at a checkpoint mid-way) is resumed, not skipped."""
-    import json
-
-    try:
-        with open(os.path.join(run, "eval", "results.json")) as fh:
-            return int(json.load(fh).get("step", -1))
-    except (OSError, ValueError, TypeError, AttributeError):
-        return -1
 
 
 def _collect_first(grid: dict) -> None:

@@ -29,18 +29,20 @@ import torch
 from tqdm.auto import tqdm
 
 from tcmrl import evaluation
+from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint
 from tcmrl.config import TrainConfig, load_config
+from tcmrl.context import infer
 from tcmrl.data import TaskData, load
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
-from tcmrl.files import ensure_dir
+from tcmrl.files import atomic_open, atomic_path, ensure_dir, write_json
 from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
-from tcmrl.nets import ContextEncoder, bf16_matmul_supported, matmul_precision
+from tcmrl.nets import bf16_matmul_supported, matmul_precision
 from tcmrl.optim import Adam
-from tcmrl.rl import ActorCritic
+from tcmrl.rl import BACKBONES
 
-CHECKPOINT = "checkpoint.pt"
+__all__ = ["CHECKPOINT", "Trainer", "train", "train_and_evaluate"]
 
 
 def pin_mmap_threshold(mib: int) -> bool:
@@ -75,17 +77,10 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # elsewhere: the best there is
 
 
-def _write_json(path: str, obj) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True)
-    os.replace(tmp, path)
-
-
 def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> None:
     """Refuse a meta-batch whose context pass cannot fit in memory, before allocating it: the encoder's
     inputs and activations (forward and backward) for B x J sequences of T transitions."""
-    width = cfg.enc_hidden or cfg.hidden
+    width = cfg.enc_hidden or cfg.hidden  # (the method's own modules are left out: a lower bound)
     layers = cfg.enc_layers or cfg.n_hidden
     per_transition = 4 * (2 * (2 * obs_dim + act_dim + 1) + 3 * width * layers + 4 * cfg.latent)
     need = cfg.meta_batch * cfg.n_ctx_traj * T * per_transition
@@ -112,7 +107,11 @@ def _context_spread(c_seq: torch.Tensor) -> dict[str, float]:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None):
+    """Algorithm 1 over the parts it is given: the dataset (read from ``cfg.data`` if not given) and the
+    agent (``Agent.build`` if not given); the backbone's update is ``rl.BACKBONES[cfg.backbone]``
+    (``rl.BRACSAC``), the method's losses its ``loss``."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None, agent: Agent | None = None):
         self.cfg, self.run_dir = cfg, run_dir
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
@@ -132,23 +131,20 @@ class Trainer:
                               f"{self.data.n_tasks} training tasks")
         H = ds.horizon
         self.seq_len = cfg.ctx_len or H
-        need = get_method(cfg.method).min_sequence_length(cfg)
+        need = get_method(cfg.method).min_sequence_length(cfg.method_config)
         self.concat = 1 if cfg.ctx_len else (cfg.ctx_concat or max(1, math.ceil(need / H)))
         if need > self.seq_len * self.concat:
-            raise ConfigError(f"config field 'K' = {cfg.K} exceeds the context sequence length "
+            raise ConfigError(f"config field 'K' = {need} exceeds the context sequence length "
                               f"{self.seq_len * self.concat}")
         _check_batch_fits(cfg, self.seq_len * self.concat, ds.obs_dim, ds.act_dim)
-        obs_dim, act_dim = ds.obs_dim, ds.act_dim
-        with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
-            torch.manual_seed(cfg.seed)
-            self.encoder = ContextEncoder.from_config(cfg, obs_dim, act_dim)
-            self.ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
-            self.method = get_method(cfg.method)(cfg, obs_dim, act_dim)
+        self.agent = agent if agent is not None else Agent.build(cfg, ds.obs_dim, ds.act_dim)
+        self.encoder, self.ac, self.method = self.agent.encoder, self.agent.ac, self.agent.method
         # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
         # point-robot step on 2 cores, measured), and none of torch.optim's import cost (tcmrl/optim.py)
-        self.opt = Adam([*self.encoder.parameters(), *self.method.parameters(), *self.ac.rl_parameters()], cfg.lr)
-        self.opt_dual = Adam(self.ac.dual.parameters(), cfg.dual_lr)
-        self.opt_alpha = Adam([self.ac.alpha], cfg.alpha_lr)
+        self.opt = Adam([*self.encoder.parameters(), *self.method.main_parameters(), *self.ac.rl_parameters()],
+                        cfg.lr)
+        self.backbone = BACKBONES[cfg.backbone](self.ac, cfg)
+        self.opt_dual, self.opt_alpha = self.backbone.opt_dual, self.backbone.opt_alpha
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = 0
@@ -166,9 +162,10 @@ class Trainer:
             self.load_checkpoint()
         elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
             raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")
-        with open(cfg_path + ".tmp", "w") as fh:
+        with atomic_open(cfg_path) as fh:
             fh.write(cfg.to_json())
-        os.replace(cfg_path + ".tmp", cfg_path)
+        split = {k: ds.split[k] for k in ("seed", "split", "test_tasks") if k in ds.split}
+        write_json(os.path.join(run_dir, SPLIT), split)
 
     # -- one gradient step ------------------------------------------------------------------------
     def sample(self):
@@ -178,87 +175,73 @@ class Trainer:
         w = self.data.sample_windows(rows, cfg.n_ctx_traj * self.concat, cfg.ctx_len or None, self.rng)
         T = self.seq_len * self.concat  # chain `concat` trajectories into one context sequence
         ctx = {k: v.reshape(B, cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
+        ctx["rows"] = rows
         return rl, ctx
+
+    def context_batch(self, rl: dict, ctx: dict, rng=None, generator=None) -> ContextBatch:
+        """Encode the context sequences of a sampled meta-batch: c^t, c_seq (per sequence), c_task (per task)."""
+        ctx = dict(ctx)
+        mask, rows = ctx.pop("mask"), ctx.pop("rows", None)
+        gen = self.gen if generator is None else generator
+        c_t, c_seq = infer(self.encoder, self.method, ctx, mask, 2, gen)
+        c_task = self.method.aggregate(c_t, mask, (1, 2))
+        return ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng if rng is None else rng, gen, c_task=c_task,
+                            task_rows=rows, step=self.step)
 
     def train_step(self) -> dict[str, float]:
         with matmul_precision(self.cfg.matmul_precision):
             return self._train_step()
 
     def _train_step(self) -> dict[str, float]:
-        cfg = self.cfg
-        rl, ctx = self.sample()
-        mask = ctx.pop("mask")
-        c_t = self.encoder(ctx["obs"], ctx["act"], ctx["ctx_rew"], ctx["next_obs"])  # (B, J, T, z)
-        c_seq = ContextEncoder.aggregate(c_t, mask, 2)
-        c_task = ContextEncoder.aggregate(c_t, mask, (1, 2))
-        method_loss, logs = self.method.loss(ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng, self.gen))
-        logs.update(_context_spread(c_seq.detach()))
+        batch = self.context_batch(*self.sample())
+        method_loss, logs = self.method.loss(batch)
+        logs.update(_context_spread(batch.c_seq.detach()))
         # The method's losses and the RL losses train disjoint parameters, so backpropagating the method's
         # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
         # before the RL graph is built (lower peak memory).
         self.opt.zero_grad(set_to_none=True)
         method_loss.backward()
-
-        B, n = rl["obs"].shape[:2]
-        c_rl = c_task.detach()[:, None, :].expand(B, n, c_task.shape[-1])  # the RL losses never train e
-        flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
-        sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
-        a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
-
-        div = pi_out = None
-        if cfg.brac or cfg.train_dual_without_brac:
-            a_shared = None
-            if not cfg.dual_fresh_samples:  # one policy sample serves D and the actor loss (sessions 1-3)
-                pi_out = self.ac.pi(sc, generator=self.gen)
-                a_shared = pi_out[0].detach()
-            div = self.ac.update_dual(sc, a, cfg, self.opt_dual, self.gen, a_pi=a_shared)
-            logs["divergence"] = div.item()
-
-        rl_loss, rl_logs = self.ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, self.gen, pi_out)
+        rl_loss, rl_logs = self.backbone.losses(batch.rl, batch.c_task, self.gen)
         rl_loss.backward()
         self.opt.step()
-        if cfg.brac:  # alpha rises when the divergence exceeds its target
-            # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂
-            self.ac.adapt_alpha(rl_logs.get("divergence_pi", div), cfg, self.opt_alpha)
-            logs["alpha"] = self.ac.alpha_used(cfg).item()
-        self.ac.update_targets(cfg.tau)
+        self.backbone.after_step(rl_logs)
         logs.update(rl_logs, loss_context=method_loss.item())
         return logs
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state(self) -> dict:
-        return {"step": self.step, "train_time": self.train_time, "encoder": self.encoder.state_dict(),
-                "ac": self.ac.state_dict(), "method": self.method.state_dict(), "opt": self.opt.state_dict(),
-                "opt_dual": self.opt_dual.state_dict(), "opt_alpha": self.opt_alpha.state_dict(),
-                "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state()}
+        st = {"step": self.step, "train_time": self.train_time, **{k: m.state_dict() for k, m in
+                                                                    self.agent.modules().items()},
+              "opt": self.opt.state_dict(), **{k: o.state_dict() for k, o in self.backbone.optimisers().items()},
+              "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state()}
+        extra = self.method.extra_state()
+        if extra:
+            st["method_extra"] = extra
+        return st
 
     def save_checkpoint(self) -> None:
-        path = os.path.join(self.run_dir, CHECKPOINT)
-        tmp = f"{path}.tmp-{os.getpid()}"
-        torch.save(self.state(), tmp)
-        os.replace(tmp, path)
+        with atomic_path(os.path.join(self.run_dir, CHECKPOINT)) as tmp:
+            torch.save(self.state(), tmp)
 
     def load_checkpoint(self) -> None:
-        path = os.path.join(self.run_dir, CHECKPOINT)
+        st = read_checkpoint(self.run_dir)
         try:
-            st = torch.load(path, weights_only=True)
-            self.encoder.load_state_dict(st["encoder"])
-            self.ac.load_state_dict(st["ac"])
-            self.method.load_state_dict(st["method"])
+            self.agent.load_state(st)
             self.opt.load_state_dict(st["opt"])
-            self.opt_dual.load_state_dict(st["opt_dual"])
-            self.opt_alpha.load_state_dict(st["opt_alpha"])
+            for k, o in self.backbone.optimisers().items():
+                o.load_state_dict(st[k])
             self.rng.bit_generator.state = json.loads(st["rng"])
             self.gen.set_state(st["gen"])
         except Exception as e:
-            raise ConfigError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from None
+            raise ConfigError(f"{os.path.join(self.run_dir, CHECKPOINT)}: cannot load checkpoint "
+                              f"({type(e).__name__}: {e})") from None
         self.step, self.train_time = int(st["step"]), float(st["train_time"])
 
     # -- the loop ---------------------------------------------------------------------------------
     def evaluate(self, split: str = "test", seed: int = 0) -> dict:
         ids = self.family.test_tasks if split == "test" else self.family.train_tasks
         with matmul_precision(self.cfg.matmul_precision):
-            return evaluation.meta_test(self.encoder, self.ac, self.family, ids, self.cfg.adapt_episodes,
+            return evaluation.meta_test(self.agent, self.family, ids, self.cfg.adapt_episodes,
                                         self.cfg.explore_steps, seed=seed)
 
     def fit(self, stop_at: int | None = None, progress: bool = True) -> dict:
@@ -298,9 +281,37 @@ class Trainer:
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
                    "peak_rss_gib_this_process": peak_rss_gib(),
                    "torch_threads": torch.get_num_threads()}
-        _write_json(os.path.join(self.run_dir, "train_summary.json"), summary)
+        write_json(os.path.join(self.run_dir, "train_summary.json"), summary, sort_keys=True)
         return summary
 
 
 def train(cfg: TrainConfig, run_dir: str, resume: bool = False, progress: bool = True) -> dict:
     return Trainer(cfg, run_dir, resume=resume).fit(progress=progress)
+
+
+def evaluated_at(run_dir: str) -> int:
+    """The step at which ``run_dir`` was last evaluated (-1: never)."""
+    try:
+        with open(os.path.join(run_dir, "eval", "results.json")) as fh:
+            return int(json.load(fh).get("step", -1))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return -1
+
+
+def train_and_evaluate(cfg: TrainConfig, run_dir: str, offline: bool = True, progress: bool = False) -> dict:
+    """Train ``cfg`` in ``run_dir`` unless it was already evaluated at ``cfg.steps`` or later, then meta-test it.
+
+    Safe to call again after any interruption: an interrupted run continues from its checkpoint with the
+    config it started with (defaults may have moved since), trained to ``cfg.steps``; a run evaluated
+    before its requested steps (a look at a checkpoint mid-way) is trained on, not skipped.
+    """
+    done = evaluated_at(run_dir)
+    if done >= cfg.steps:
+        with open(os.path.join(run_dir, "eval", "results.json")) as fh:
+            return json.load(fh)
+    resume = os.path.exists(os.path.join(run_dir, CHECKPOINT))
+    if resume:
+        steps, cfg = cfg.steps, load_config(os.path.join(run_dir, "config.json"))
+        cfg.steps = steps
+    Trainer(cfg, run_dir, resume=resume).fit(progress=progress)
+    return evaluation.evaluate_run(run_dir, offline=offline)

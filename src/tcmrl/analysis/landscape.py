@@ -15,14 +15,13 @@ Reported (``L0`` = loss at the centre, grid over [-1, 1]^2):
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
 import torch
 
-from tcmrl.methods import ContextBatch
-from tcmrl.nets import ContextEncoder
+from tcmrl.files import atomic_path, write_json
+from tcmrl.nets import matmul_precision
 
 
 def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list[torch.Tensor]:
@@ -40,12 +39,19 @@ def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list
 
 def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1, seed: int = 0,
               out_dir: str | None = None) -> dict:
+    """At the run's own matmul precision (``matmul_precision`` of its config)."""
     from tcmrl.config import load_config
-    from tcmrl.train import Trainer
 
     cfg = load_config(os.path.join(run_dir, "config.json"))
+    with matmul_precision(cfg.matmul_precision):
+        return _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir)
+
+
+def _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir) -> dict:
+    from tcmrl.train import Trainer
+
     tr = Trainer(cfg, run_dir, resume=True)
-    params = [*tr.encoder.parameters(), *tr.method.parameters()]
+    params = [*tr.encoder.parameters(), *tr.method.main_parameters()]
     theta = [p.detach().clone() for p in params]
     tr.rng = np.random.default_rng(seed)
     batches = [tr.sample() for _ in range(n_batches)]
@@ -53,11 +59,8 @@ def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1
     def loss() -> torch.Tensor:
         total = 0.0
         for k, (rl, ctx) in enumerate(batches):
-            ctx = dict(ctx)
-            mask = ctx.pop("mask")
-            c_t = tr.encoder(ctx["obs"], ctx["act"], ctx["ctx_rew"], ctx["next_obs"])
-            c_seq = ContextEncoder.aggregate(c_t, mask, 2)
-            b = ContextBatch(c_t, mask, c_seq, ctx, rl, np.random.default_rng([seed, k]), torch.Generator())
+            b = tr.context_batch(rl, ctx, np.random.default_rng([seed, k]), torch.Generator().manual_seed(k))
+            b.train = False  # a method's own optimisers (E6) must not step here
             total = total + tr.method.loss(b)[0]
         return total / n_batches
 
@@ -110,9 +113,9 @@ def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1
            "low_loss_area_fraction": float((L <= L0 + 0.1 * abs(L0)).mean())}
     out_dir = out_dir or os.path.join(run_dir, "landscape")
     os.makedirs(out_dir, exist_ok=True)
-    np.savez(os.path.join(out_dir, "landscape.npz"), alpha=axis, beta=axis, loss=L)
-    with open(os.path.join(out_dir, "landscape.json"), "w") as fh:
-        json.dump(res, fh, indent=1)
+    with atomic_path(os.path.join(out_dir, "landscape.npz")) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, alpha=axis, beta=axis, loss=L)
+    write_json(os.path.join(out_dir, "landscape.json"), res)
     _plot(A, Bm, L, res, os.path.join(out_dir, "landscape.png"))
     return res
 

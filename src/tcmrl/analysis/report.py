@@ -1,5 +1,9 @@
 """``tcmrl report RUN... --out DIR``: aggregate runs over seeds into the paper's tables and figures.
 
+The report is the list ``SECTIONS`` of table builders, each ``(ReportContext) -> markdown lines`` that
+also writes its CSV or figure; a method adds its own tables by declaring ``variants`` / ``paper_ablations``
+and ``swept_fields`` (``methods/base.py``).
+
 Runs are grouped by (family, method, variant[, K]). Each cell is the mean over seeds ± the half-width
 of a 95% bootstrap confidence interval of the mean (``scipy.stats.bootstrap``, percentile method,
 10,000 resamples; with one seed there is no interval and the cell says so). Writes ``report.md``,
@@ -13,16 +17,22 @@ import csv
 import json
 import os
 from collections import defaultdict
+from dataclasses import dataclass
 
 import numpy as np
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
-from tcmrl.config import FAMILY_DEFAULTS, VARIANTS, TrainConfig
+from tcmrl.config import config_from_dict, make_train_config
 from tcmrl.envs import paper_family
 from tcmrl.errors import ConfigError
-from tcmrl.paper import table2_returns, table3_ablations, table4_subtrajectory_length, table9_dataset_returns
+from tcmrl.files import atomic_open
+from tcmrl.methods import get_method
+from tcmrl.paper import table2_returns, table9_dataset_returns
 
-PAPER_METHOD = {"tcmrl": "TCMRL", "focal": "FOCAL"}
+
+def paper_name(method: str) -> str:
+    """The method's label in the paper's tables (its registered ``paper_name``)."""
+    return get_method(method).paper_name or method
 
 
 def mean_ci(values, seed: int = 0) -> tuple[float, float | None]:
@@ -49,14 +59,14 @@ def fmt(mean: float, ci: float | None) -> str:
     return f"{mean:.2f} ± {ci:.2f}" if ci is not None else f"{mean:.2f} (1 seed)"
 
 
-def variant_of(cfg: dict) -> str:
-    base = TrainConfig()
-    for name, changes in VARIANTS.items():
-        keys = {"w_cm", "w_cycl", "use_for", "use_back", "use_inv"}
-        want = {k: changes.get(k, getattr(base, k)) for k in keys}
-        if all(cfg.get(k) == v for k, v in want.items()):
-            return name
-    return "custom"
+def swept_values(cfg) -> dict:
+    """The run's values of its method's ``swept_fields`` (TCMRL: K), and whether each is the family default."""
+    cls = get_method(cfg.method)
+    if not cls.swept_fields:
+        return {}
+    default = make_train_config(cfg.family, cfg.method).method_config
+    return {k: (getattr(cfg.method_config, k), getattr(cfg.method_config, k) == getattr(default, k))
+            for k in cls.swept_fields}
 
 
 def load_runs(paths: list[str]) -> list[dict]:
@@ -68,16 +78,18 @@ def load_runs(paths: list[str]) -> list[dict]:
         if not os.path.exists(res_path):
             raise ConfigError(f"{p}: not evaluated yet (no eval/results.json): run `tcmrl evaluate {p}`")
         with open(cfg_path) as fh:
-            cfg = json.load(fh)
+            raw = json.load(fh)
+        cfg = config_from_dict(raw, cfg_path)
         with open(res_path) as fh:
             res = json.load(fh)
         summ = {}
         if os.path.exists(os.path.join(p, "train_summary.json")):
             with open(os.path.join(p, "train_summary.json")) as fh:
                 summ = json.load(fh)
-        default_k = FAMILY_DEFAULTS[cfg["family"]].get("K", TrainConfig().K)
-        runs.append({"path": p, "cfg": cfg, "res": res, "summary": summ, "variant": variant_of(cfg),
-                     "K": cfg["K"], "default_K": cfg["K"] == default_k})
+        swept = swept_values(cfg)
+        runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "variant": cfg.variant,
+                     "swept": {k: v for k, (v, _) in swept.items()},
+                     "default_swept": all(d for _, d in swept.values())})
     return runs
 
 
@@ -89,10 +101,11 @@ def config_differences(runs: list[dict]) -> list[str]:
     """
     import dataclasses
 
-    from tcmrl.config import LEGACY_VALUES
+    def flat(cfg) -> dict:  # the resolved config (legacy values filled in), the method's block inlined
+        d = dataclasses.asdict(cfg)
+        return {**{k: v for k, v in d.items() if k != "method_config"}, **d["method_config"]}
 
-    base = {**dataclasses.asdict(TrainConfig()), **LEGACY_VALUES}
-    cfgs = [{**base, **r["cfg"]} for r in runs]
+    cfgs = [flat(r["config"] if "config" in r else config_from_dict(r["cfg"], "run config")) for r in runs]
     keys = sorted(set().union(*cfgs) - {"seed"})
     return [k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
 
@@ -108,12 +121,10 @@ def _difference_notes(groups: dict) -> list[str]:
 
 
 def _write_csv(path: str, header: list[str], rows: list[list]) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", newline="") as fh:
+    with atomic_open(path, newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def _landscape_table(main: dict, out_dir: str) -> list[str]:
@@ -193,21 +204,56 @@ def _plot_curves(groups: dict, out_dir: str) -> list[str]:
     return paths
 
 
-def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
-    runs = load_runs(paths)
-    if not runs:
-        raise ConfigError("report: no runs given")
-    os.makedirs(out_dir, exist_ok=True)
-    paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
-    md = ["# tcmrl report", "", f"{len(runs)} runs. Cells: mean ± half-width of the 95% bootstrap CI of the mean "
-          "over seeds (scipy.stats.bootstrap, percentile, 10k resamples). Paper values from its Table 2 "
-          "(6 seeds).", ""]
+def _method_tables(runs: list[dict], out_dir: str) -> list[str]:
+    """Tables a method adds: its variants against the paper's ablation cells (TCMRL: Table 3), and each of
+    its ``swept_fields`` (TCMRL: Table 4, K), wherever the runs hold more than one value per family."""
+    md = []
+    for method in sorted({r["cfg"]["method"] for r in runs}):
+        cls = get_method(method)
+        mine = [r for r in runs if r["cfg"]["method"] == method]
+        tables = []
+        if len(cls.variants) > 1:
+            tables.append((f"Ablations of {cls.paper_name}" + (" (Table 3)" if cls.paper_ablations else ""),
+                           "variant", lambda r: r["variant"] if r["default_swept"] else None, cls.paper_ablations))
+        for field, (title, paper_fn) in cls.swept_fields.items():
+            tables.append((title, field, lambda r, f=field: r["swept"][f] if r["variant"] == "full" else None,
+                           paper_fn))
+        for title, key, value_of, paper_fn in tables:
+            groups = defaultdict(list)
+            for r in mine:
+                v = value_of(r)
+                if v is not None:
+                    groups[(r["cfg"]["family"], v)].append(r)
+            if len(groups) <= len({f for f, _ in groups}):
+                continue  # nothing to compare
+            paper_cells = paper_fn() if paper_fn else {}
+            md += ["", f"## {title}", "", f"| family | {key} | seeds | OOD | OOD (paper) | ID | ID (paper) |",
+                   "|---|---|---|---|---|---|---|"]
+            rows = []
+            for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
+                ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
+                id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
+                p_ood, p_id = (paper_cells.get((paper_family(family), t, v)) for t in ("ood", "id"))
+                md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
+                rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
+            md += _difference_notes(groups)
+            _write_csv(os.path.join(out_dir, f"{method}-{key}.csv"), ["family", key, "seeds", "ood_mean",
+                                                                      "ood_ci95", "id_mean", "id_ci95"], rows)
+    return md
 
-    # Table 2: main comparison (full variant, default K)
-    main = defaultdict(list)
-    for r in runs:
-        if r["variant"] == "full" and r["default_K"]:
-            main[(r["cfg"]["family"], r["cfg"]["method"])].append(r)
+
+@dataclass
+class ReportContext:
+    runs: list[dict]
+    main: dict  # (family, method) -> the runs of Table 2: full variant at the default swept fields
+    out_dir: str
+    tsne: bool = True
+
+
+def table2_returns_section(ctx: ReportContext) -> list[str]:
+    """Table 2: the main comparison (each method's full variant at its default swept fields) beside the paper."""
+    main, out_dir, md = ctx.main, ctx.out_dir, []
+    paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
     rows = []
     md += ["## Table 2: meta-test returns", "",
            "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) "
@@ -216,8 +262,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     for (family, method), rs in sorted(main.items()):
         ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
         rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
-        p_ood = paper.get((paper_family(family), "ood", PAPER_METHOD.get(method, method)))
-        p_id = paper.get((paper_family(family), "id", PAPER_METHOD.get(method, method)))
+        p_ood = paper.get((paper_family(family), "ood", paper_name(method)))
+        p_id = paper.get((paper_family(family), "id", paper_name(method)))
         steps = sorted({r["res"]["step"] for r in rs})
         off = "n/a"
         if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
@@ -229,35 +275,17 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     md += _difference_notes(main)
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
+    return md
 
-    # Table 3 (ablations) and Table 4 (K)
-    for title, key, fname in (("Table 3: ablations of TCMRL", "variant", "table3.csv"),
-                              ("Table 4: subtrajectory length K", "K", "table4.csv")):
-        groups = defaultdict(list)
-        for r in runs:
-            if r["cfg"]["method"] != "tcmrl":
-                continue
-            if key == "variant" and r["default_K"]:
-                groups[(r["cfg"]["family"], r["variant"])].append(r)
-            if key == "K" and r["variant"] == "full":
-                groups[(r["cfg"]["family"], r["K"])].append(r)
-        if len(groups) <= len({f for f, _ in groups}):
-            continue  # nothing to compare
-        paper_cells = table3_ablations() if key == "variant" else table4_subtrajectory_length()
-        md += ["", f"## {title}", "", f"| family | {key} | seeds | OOD | OOD (paper) | ID | ID (paper) |",
-               "|---|---|---|---|---|---|---|"]
-        rows = []
-        for (family, v), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], str(kv[0][1]))):
-            ood = mean_ci([r["res"]["ood"]["return"] for r in rs])
-            id_ = mean_ci([r["res"]["id"]["return"] for r in rs])
-            p_ood, p_id = (paper_cells.get((paper_family(family), t, v)) for t in ("ood", "id"))
-            md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
-            rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
-        md += _difference_notes(groups)
-        _write_csv(os.path.join(out_dir, fname), ["family", key, "seeds", "ood_mean", "ood_ci95", "id_mean",
-                                                  "id_ci95"], rows)
 
-    # Table 1: context metrics (offline trajectory contexts, all tasks), averaged over seeds
+def method_tables_section(ctx: ReportContext) -> list[str]:
+    """The tables methods add (``_method_tables``)."""
+    return _method_tables(ctx.runs, ctx.out_dir)
+
+
+def table1_contexts_section(ctx: ReportContext) -> list[str]:
+    """Table 1: context metrics (offline trajectory contexts, all tasks), averaged over seeds."""
+    main, out_dir, md = ctx.main, ctx.out_dir, []
     md += ["", "## Table 1: intra-task similarity / inter-task distinctness of contexts", "",
            "Offline trajectory contexts (10 per task, all tasks). Intra: same-task pairs; inter: different tasks.",
            "", "| family | method | intra cos ↑ | intra euclid ↓ | intra L1 ↓ | inter cos ↓ | inter euclid ↑ | "
@@ -275,8 +303,12 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         rows.append([family, method] + [avg[k] for k in keys])
     _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", "intra_cosine", "intra_euclidean",
                                                      "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"], rows)
+    return md
 
-    # Online contexts: does the context inferred during meta-testing identify the task? (every variant)
+
+def online_contexts_section(ctx: ReportContext) -> list[str]:
+    """Online contexts: does the context inferred during meta-testing identify the task? (every variant)"""
+    runs, out_dir, md = ctx.runs, ctx.out_dir, []
     groups = defaultdict(list)
     for r in runs:
         groups[(r["cfg"]["family"], r["cfg"]["method"], r["variant"])].append(r)
@@ -303,8 +335,12 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                      " ".join(f"{d:.4f}" for d in rel)])
     _write_csv(os.path.join(out_dir, "online_contexts.csv"), ["family", "method", "variant", "seeds",
                                                               "accuracy_per_episode", "rel_distance_per_episode"], rows)
+    return md
 
-    # Table 8: cost
+
+def table8_cost_section(ctx: ReportContext) -> list[str]:
+    """Table 8: cost per run on this machine."""
+    main, md = ctx.main, []
     md += ["", "## Table 8: cost per run (this machine)", "",
            "| family | method | seeds | train steps/s | train time (s) | test time (s, OOD) | peak RSS (GiB) |",
            "|---|---|---|---|---|---|---|"]
@@ -314,8 +350,12 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         et = np.mean([r["res"]["ood"]["test_time_s"] for r in rs])
         mem = np.mean([r["summary"].get("peak_rss_gib_this_process", np.nan) for r in rs])
         md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {et:.2f} | {mem:.2f} |")
+    return md
 
-    # Table 9: datasets used
+
+def table9_datasets_section(ctx: ReportContext) -> list[str]:
+    """Table 9: the average return of the datasets the runs used."""
+    runs, md = ctx.runs, []
     md += ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper |",
            "|---|---|---|---|"]
     from tcmrl.data import load
@@ -330,12 +370,16 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         ds = load(d, verify=False)
         md.append(f"| {ds.family} | {os.path.basename(d)} ({ds.profile}) | {ds.returns().mean():.2f} | "
                   f"{t9.get(paper_family(ds.family), 'n/a')} |")
+    return md
 
-    # Figures
+
+def figures_section(ctx: ReportContext) -> list[str]:
+    """Figure 9 (adaptation curves) and Figure 5 (t-SNE of contexts)."""
+    main, out_dir, md = ctx.main, ctx.out_dir, []
     md += ["", "## Figures", ""]
     for p in _plot_curves(main, out_dir):
         md.append(f"![adaptation]({os.path.basename(p)})")
-    if tsne:
+    if ctx.tsne:
         for (family, method), rs in sorted(main.items()):
             z = np.load(os.path.join(rs[0]["path"], "eval", "contexts.npz"), allow_pickle=False)
             c, ids, test = z["offline_contexts"], z["offline_task_ids"], z["offline_is_test"]
@@ -349,13 +393,38 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
                              title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)",
                              task_scalar=scal, scalar_name="task parameter (1-D summary)")
             md.append(f"![t-SNE]({os.path.basename(path)})")
-    md += _landscape_table(main, out_dir)
+    return md
+
+
+def landscape_section(ctx: ReportContext) -> list[str]:
+    """Table 7 / Figure 11 from the runs that hold ``tcmrl landscape`` results."""
+    return _landscape_table(ctx.main, ctx.out_dir)
+
+# The report, top to bottom: each builder returns its markdown lines (and writes its CSV / figures).
+SECTIONS = [table2_returns_section, method_tables_section, table1_contexts_section, online_contexts_section,
+            table8_cost_section, table9_datasets_section, figures_section, landscape_section]
+
+
+def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
+    runs = load_runs(paths)
+    if not runs:
+        raise ConfigError("report: no runs given")
+    os.makedirs(out_dir, exist_ok=True)
+    main = defaultdict(list)
+    for r in runs:
+        if r["variant"] == "full" and r["default_swept"]:
+            main[(r["cfg"]["family"], r["cfg"]["method"])].append(r)
+    ctx = ReportContext(runs, main, out_dir, tsne)
+    md = ["# tcmrl report", "", f"{len(runs)} runs. Cells: mean ± half-width of the 95% bootstrap CI of the mean "
+          "over seeds (scipy.stats.bootstrap, percentile, 10k resamples). Paper values from its Table 2 "
+          "(6 seeds).", ""]
+    for section in SECTIONS:
+        md += section(ctx)
     prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
-    md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}, K={r['K']}, seed "
+    swept = lambda r: "".join(f", {k}={v}" for k, v in r["swept"].items())  # noqa: E731
+    md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
                                  f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)})" for r in runs]
-    text = "\n".join(md) + "\n"
     path = os.path.join(out_dir, "report.md")
-    with open(f"{path}.tmp-{os.getpid()}", "w") as fh:
-        fh.write(text)
-    os.replace(f"{path}.tmp-{os.getpid()}", path)
+    with atomic_open(path) as fh:
+        fh.write("\n".join(md) + "\n")
     return path

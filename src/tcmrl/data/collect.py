@@ -34,7 +34,7 @@ from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
 from tcmrl.envs import get_family
 from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
-from tcmrl.files import ensure_dir
+from tcmrl.files import atomic_open, atomic_path, ensure_dir
 from tcmrl.rollout import run_episodes, vector_step
 
 POINT_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind")
@@ -63,6 +63,7 @@ class CollectConfig:
     tau: float = 0.005
     tasks_per_chunk: int = 0  # tasks trained together; 0 = all tasks in one chunk (the unit of sharding)
     rollout_envs: int = 0  # envs stepped at once for a checkpoint's rollouts (bounds memory); 0 = all
+    # (per-task mode: rounded down to whole repeats of the chunk's tasks, at least one)
     state_every: int = 0  # learner-state checkpoint interval for resume (0 = every checkpoint)
     family_seed: int = 0  # seeds the tasks and the split (tcmrl.envs.get_family)
     split: str = "random"
@@ -214,6 +215,8 @@ class Collector:
         batch, each block written to its part file at once (one block = all envs: as sessions 1-3)."""
         envs = self.chunk.task_ids * self.cfg.n_traj  # env order (repeat, task), as the dataset rows
         size = self.cfg.rollout_envs or len(envs)
+        if not self.cond:  # per-task agents act as one batched ensemble on whole repeats of the chunk's tasks
+            size = max(self.n, size // self.n * self.n)
         for b, s0 in enumerate(range(0, len(envs), size)):
             ids = envs[s0:s0 + size]
             venv = self.fam.make_vector_env(ids)
@@ -242,9 +245,8 @@ class Collector:
         st = {"step": self.step, "agent": self.agent.state_dict(), "optim": self.agent.optim_state(),
               "buffer": self.buffer.state(), "gen": self.gen.get_state(),
               "recent_returns": torch.tensor(self.recent_returns[-200:], dtype=torch.float64)}
-        tmp = f"{self.chunk.state_path}.tmp-{os.getpid()}"
-        torch.save(st, tmp)
-        os.replace(tmp, self.chunk.state_path)
+        with atomic_path(self.chunk.state_path) as tmp:
+            torch.save(st, tmp)
 
     def load_state(self) -> None:
         try:
@@ -389,10 +391,8 @@ def _claim_parts_dir(parts_dir: str, cfg: CollectConfig) -> None:
                 raise ConfigError(f"{cfg_path}: an unfinished collection with a different config is there; "
                                   f"remove {parts_dir} to start over")
         return
-    tmp = f"{cfg_path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as fh:
+    with atomic_open(cfg_path) as fh:
         fh.write(cfg_json)
-    os.replace(tmp, cfg_path)
 
 
 def _chunks(cfg: CollectConfig, fam, parts_dir: str) -> list[_Chunk]:
@@ -439,14 +439,12 @@ def _run_ray(family, cfg, out_dir, todo, overrides, workers) -> None:
 
 
 def _save_part(path: str, traj: dict) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
     import h5py
 
-    with h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         for k, v in traj.items():
             if k != "mask":
                 f.create_dataset(k, data=v)
-    os.replace(tmp, path)
 
 
 def _join_parts(path: str, sources: list[str], fields: list[str]) -> None:
@@ -463,8 +461,7 @@ def _join_parts(path: str, sources: list[str], fields: list[str]) -> None:
                         "files to redo it") from None
     if not sources:
         raise DataError(f"{path}: the chunk made no rollouts (no kept checkpoint reached?)")
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with h5py.File(tmp, "w") as out:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as out:
         for k in fields:
             n = sum(s[k][0][0] for s in shapes)
             d = out.create_dataset(k, shape=(n, *shapes[0][k][0][1:]), dtype=shapes[0][k][1])
@@ -473,4 +470,3 @@ def _join_parts(path: str, sources: list[str], fields: list[str]) -> None:
                 with h5py.File(p, "r") as f:
                     d[r0:r0 + s[k][0][0]] = f[k][()]
                 r0 += s[k][0][0]
-    os.replace(tmp, path)

@@ -29,6 +29,7 @@ import h5py
 import numpy as np
 
 from tcmrl.errors import DataError
+from tcmrl.files import atomic_path
 
 FORMAT = "tcmrl-offline-meta-rl"
 SCHEMA_VERSION = 1
@@ -83,10 +84,6 @@ class Dataset:
         return np.flatnonzero(sel)
 
 
-def _atomic_path(path: str) -> str:
-    return f"{path}.tmp-{os.getpid()}"
-
-
 def _write_header(f: h5py.File, ds: Dataset) -> None:
     """Root attributes, task parameters and the split: everything but the trajectories."""
     from tcmrl import __version__
@@ -116,17 +113,12 @@ def _create(g: h5py.Group, name: str, shape: tuple, dtype) -> h5py.Dataset:
 def _atomic_h5(path: str, write) -> None:
     """Run ``write(h5py.File)`` on a temp file, fsync it and rename it to ``path``."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = _atomic_path(path)
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             write(f)
             f.flush()
         with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def save(ds: Dataset, path: str) -> None:
@@ -190,6 +182,15 @@ def _read(f: h5py.File, key: str, path: str, verify: bool) -> np.ndarray:
     if verify and f[key].attrs.get("sha256") != sha256(arr):
         raise DataError(f"{path}: field '{key}' fails its checksum (file corrupt or modified)")
     return arr
+
+
+def read_split(path: str) -> dict:
+    """The task split recorded in a dataset file (its ``split`` attribute), without reading any array."""
+    try:
+        with h5py.File(path, "r") as f:
+            return json.loads(f.attrs["split"])
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise DataError(f"{path}: cannot read the dataset's task split ({type(e).__name__}: {e})") from None
 
 
 def load(path: str, family: str | None = None, verify: bool = True) -> Dataset:

@@ -1,6 +1,15 @@
-"""Methods: context objectives over the shared backbone, registered by name (``METHODS``)."""
+"""Methods: context objectives over the shared backbone, one file each, registered by name (``METHODS``).
 
-from tcmrl.methods import focal, tcmrl  # noqa: F401  (registers "focal" and "tcmrl")
-from tcmrl.methods.base import METHODS, ContextBatch, ContextMethod, get_method, register
+The rest of the library asks this registry (names, paper labels, configs, variants); no method is
+named outside this package. ``FLAGSHIP`` is the paper's method, ``REFERENCE`` the baseline it is
+benchmarked against (``tcmrl bench overhead``).
+"""
 
-__all__ = ["METHODS", "ContextBatch", "ContextMethod", "get_method", "register"]
+from tcmrl.methods import csro, focal, tcmrl, unicorn  # noqa: F401  (registers each)
+from tcmrl.methods.base import DEFAULT_METHOD, METHODS, ContextBatch, ContextMethod, get_method, register
+
+FLAGSHIP = DEFAULT_METHOD
+REFERENCE = focal.FOCAL.name
+
+__all__ = ["DEFAULT_METHOD", "FLAGSHIP", "METHODS", "REFERENCE", "ContextBatch", "ContextMethod", "get_method",
+           "register"]

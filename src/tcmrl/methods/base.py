@@ -1,13 +1,37 @@
-"""The method layer: a method is a set of context objectives over the shared backbone.
+"""The method seam: a method is a set of context objectives over the shared backbone.
 
-A method subclasses ``ContextMethod``, owns the extra modules its losses need (estimators, the
-bilinear W, ...; they are trained by the same optimiser as the encoder) and implements
-``loss(batch) -> (loss, logs)``. Register it with ``@register("name")``; ``tcmrl train --method
-name`` then uses it. Baselines to come (CORRO, CSRO, UNICORN, ...) are one small file each.
+A method is one file in ``methods/`` with two classes:
+
+* a **config dataclass** of the method's own fields (loss weights, module sizes, ...), with dataclass
+  defaults; it travels as the ``method_config`` block of ``TrainConfig`` and ``config.json``;
+* a ``ContextMethod`` subclass, registered with ``@register``, that owns the modules its losses need
+  (estimators, a variational net, a GAN, ...) and implements ``loss(batch) -> (loss, logs)``.
+
+Class attributes of the method declare what the library needs to know (read by ``config``, the CLI,
+sweeps and the report, which never name a method):
+
+``name``, ``paper_name``  registered name (``tcmrl train --method name``) and the label of the paper's tables
+``Config``                the config dataclass
+``defaults``              overrides applied for every family; keys may be method or ``TrainConfig`` fields
+                          (e.g. ``latent``, ``enc_hidden``: the source's encoder)
+``family_defaults``       per-family overrides, applied after ``defaults``
+``variants``              named switches (Table 3's ablations are TCMRL's variants); "full" = none
+``paper_ablations``       (optional) the paper's cells of the variants, for the report's ablation table
+``swept_fields``          (optional) method fields the report tabulates when runs differ in them
+                          (TCMRL: ``K``, Table 4): {field: (title, paper_cells_fn or None)}
+``in_quickstart``         whether ``tcmrl quickstart`` trains it
+
+Hooks with defaults (override where the method needs them; BASELINES.md §1 numbers them E1-E10):
+
+``min_sequence_length(mcfg)``  shortest context sequence the losses need (TCMRL: K)
+``aggregate(c_t, mask, dims)`` (E2) per-transition contexts -> one context; default the masked mean
+``private_parameters()``       (E6) parameters the method trains itself, left out of the main optimiser
+``extra_state()`` / ``load_extra_state(st)`` (E6) the state of those optimisers, saved in the checkpoint
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,15 +39,19 @@ import torch
 from torch import nn
 
 METHODS: dict[str, type[ContextMethod]] = {}
+DEFAULT_METHOD = "tcmrl"  # the paper's method: what ``tcmrl train`` trains without --method
 
 
-def register(name: str):
-    def deco(cls):
-        cls.name = name
-        METHODS[name] = cls
-        return cls
+def register(cls):
+    """Class decorator: make ``cls`` available as ``--method cls.name`` (its declarations are checked on
+    first use, ``check_declarations``: the config module is not importable yet at registration)."""
+    if not cls.name or not dataclasses.is_dataclass(cls.Config):
+        raise TypeError(f"{cls.__name__}: a method needs a name and a Config dataclass")
+    METHODS[cls.name] = cls
+    return cls
 
-    return deco
+
+_CHECKED: set[str] = set()
 
 
 def get_method(name: str) -> type[ContextMethod]:
@@ -31,7 +59,11 @@ def get_method(name: str) -> type[ContextMethod]:
 
     if name not in METHODS:
         raise ConfigError(f"unknown method '{name}' (registered: {', '.join(sorted(METHODS))})")
-    return METHODS[name]
+    cls = METHODS[name]
+    if name not in _CHECKED:
+        cls.check_declarations()
+        _CHECKED.add(name)
+    return cls
 
 
 @dataclass
@@ -43,11 +75,15 @@ class ContextBatch:
 
     c_t: torch.Tensor  # (B, J, T, z) per-transition contexts c^t (Eq. 1)
     mask: torch.Tensor  # (B, J, T) bool, False on padding past an early termination
-    c_seq: torch.Tensor  # (B, J, z) sequence contexts: masked mean of c^t
+    c_seq: torch.Tensor  # (B, J, z) sequence contexts: aggregate of c^t over each sequence
     ctx: dict[str, torch.Tensor]  # the context sequences' fields (obs, act, ctx_rew, next_obs): (B, J, T, .)
     rl: dict[str, torch.Tensor]  # the RL batch of each task: (B, n, .)
     rng: np.random.Generator
     generator: torch.Generator
+    c_task: torch.Tensor | None = None  # (B, z) task contexts: aggregate over all J sequences (the RL's context)
+    task_rows: np.ndarray | None = None  # (B,) (E3) each task's row in the training TaskData
+    step: int = 0  # (E3) the gradient step this batch is for
+    train: bool = True  # False (landscape, diagnostics): the loss only, no steps of the method's own optimisers
 
     @property
     def labels(self) -> torch.Tensor:
@@ -56,18 +92,90 @@ class ContextBatch:
         return torch.arange(b).repeat_interleave(j)
 
 
+@dataclass
+class NoConfig:
+    """The config of a method without fields of its own."""
+
+
 class ContextMethod(nn.Module):
     name = ""
+    paper_name = ""
+    Config: type = NoConfig
+    defaults: dict = {}
+    family_defaults: dict[str, dict] = {}
+    variants: dict[str, dict] = {"full": {}}
+    paper_ablations = None
+    swept_fields: dict[str, tuple] = {}
+    in_quickstart = False
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
+        """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""
         super().__init__()
-        self.cfg = cfg
+        self.train_cfg = cfg
+        self.cfg = cfg.method_config
+        self.obs_dim, self.act_dim, self.latent = obs_dim, act_dim, cfg.latent
+
+    # -- declarations -----------------------------------------------------------------------------
+    @classmethod
+    def check_declarations(cls) -> None:
+        """Every key of ``defaults``, ``family_defaults`` and ``variants`` names a field (a TypeError: a bug
+        in the method's file, not in the user's input)."""
+        if "full" not in cls.variants:
+            raise TypeError(f"{cls.__name__}: variants must include 'full'")
+        for where, changes in [("defaults", cls.defaults), *((f"variant {v}", c) for v, c in cls.variants.items()),
+                               *((f"family_defaults[{f}]", c) for f, c in cls.family_defaults.items())]:
+            cls.check_keys(changes, where)
+
+    @classmethod
+    def check_keys(cls, changes: dict, where: str) -> None:
+        from tcmrl.config import TrainConfig
+
+        own = {f.name for f in dataclasses.fields(cls.Config)}
+        train = {f.name for f in dataclasses.fields(TrainConfig)}
+        clash = own & train
+        if clash:
+            raise TypeError(f"{cls.__name__}.Config fields {sorted(clash)} shadow TrainConfig fields")
+        bad = set(changes) - own - train
+        if bad:
+            raise TypeError(f"{cls.__name__}.{where}: unknown field(s) {sorted(bad)}")
+
+    @classmethod
+    def field_names(cls) -> set[str]:
+        return {f.name for f in dataclasses.fields(cls.Config)}
+
+    @classmethod
+    def resolved_defaults(cls, family: str) -> dict:
+        """The method's overrides for ``family`` (method and TrainConfig fields together)."""
+        return {**cls.defaults, **cls.family_defaults.get(family, {})}
 
     @staticmethod
-    def min_sequence_length(cfg) -> int:
+    def min_sequence_length(mcfg) -> int:
         """The shortest context sequence the method's losses need (TCMRL: its subtrajectory length K).
         The trainer chains whole trajectories until a sequence is at least this long."""
         return 1
 
+    # -- training ---------------------------------------------------------------------------------
     def loss(self, batch: ContextBatch) -> tuple[torch.Tensor, dict[str, float]]:
         raise NotImplementedError
+
+    @staticmethod
+    def aggregate(c_t: torch.Tensor, mask: torch.Tensor, dims) -> torch.Tensor:
+        """(E2) The context of a set of transitions: the masked mean of their c^t over ``dims`` (Eq. 1)."""
+        m = mask.unsqueeze(-1).to(c_t.dtype)
+        return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)
+
+    def private_parameters(self) -> list[nn.Parameter]:
+        """(E6) Parameters this method updates with its own optimisers inside ``loss``."""
+        return []
+
+    def main_parameters(self) -> list[nn.Parameter]:
+        """The method's parameters trained by the main optimiser (with the encoder)."""
+        private = {id(p) for p in self.private_parameters()}
+        return [p for p in self.parameters() if id(p) not in private]
+
+    def extra_state(self) -> dict:
+        """(E6) State outside ``state_dict`` (own optimisers, pools) that a bit-identical resume needs."""
+        return {}
+
+    def load_extra_state(self, state: dict) -> None:
+        pass

@@ -9,14 +9,37 @@ Two forms of the loss over pairs i < j of sequence contexts (c_i, c_j) (``dm_for
 * ``code`` (L_FOCAL^code, BASELINES.md; CSRO ``FOCAL_z_loss``), always separate:
       sum_same sqrt(mean_d (c_i - c_j)^2 + 1e-3) / (n_pos + 1e-3)
     + sum_diff zeta / (mean_d (c_i - c_j)^2 + eps) / (n_neg + 1e-3)
-  The FOCAL baseline runs in this form with weight 10 (config.METHOD_DEFAULTS).
+  The FOCAL baseline runs in this form with weight 10 (``FOCAL.defaults``; CSRO / IDAQ / ER-TRL's
+  w_FOCAL, BASELINES.md §10; SPEC §7).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
+from tcmrl.errors import ConfigError
 from tcmrl.methods.base import ContextBatch, ContextMethod, register
+
+
+@dataclass
+class DistanceMetricConfig:
+    """The fields of L_Dm (Eq. 20), shared by every method that uses it."""
+
+    w_dm: float = 1.0  # weight of L_Dm
+    dm_zeta: float = 1.0
+    dm_eps: float = 0.1
+    # "paper" = Eq. 20 per pair; "code" = FOCAL's code form (L_FOCAL^code, BASELINES.md; FOCAL's default)
+    dm_form: str = "paper"
+    # "separate": mean over same-task pairs + mean over different-task pairs (FOCAL's code, SPEC §7);
+    # "pooled": one mean over all pairs (sessions 1-3). The "code" form is always separate.
+    dm_agg: str = "separate"
+
+    def check(self) -> None:
+        for k, options in (("dm_form", ("paper", "code")), ("dm_agg", ("separate", "pooled"))):
+            if getattr(self, k) not in options:
+                raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(self, k)!r}")
 
 
 def _pairs(c: torch.Tensor, labels: torch.Tensor):
@@ -61,8 +84,13 @@ def dm_loss(c: torch.Tensor, labels: torch.Tensor, cfg) -> torch.Tensor:
     return distance_metric_loss(c, labels, cfg.dm_zeta, cfg.dm_eps, cfg.dm_agg)
 
 
-@register("focal")
+@register
 class FOCAL(ContextMethod):
+    name, paper_name = "focal", "FOCAL"
+    Config = DistanceMetricConfig
+    defaults = dict(dm_form="code", w_dm=10.0)
+    in_quickstart = True
+
     def loss(self, batch: ContextBatch):
         z = batch.c_seq.reshape(-1, batch.c_seq.shape[-1])
         l_dm = dm_loss(z, batch.labels, self.cfg)

@@ -19,13 +19,16 @@ Total encoder loss (paper Sec. 4, SPEC §4):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from tcmrl.errors import ConfigError
 from tcmrl.methods.base import ContextBatch, ContextMethod, register
-from tcmrl.methods.focal import dm_loss
+from tcmrl.methods.focal import DistanceMetricConfig, dm_loss
 from tcmrl.nets import mlp
 
 CASES = ("all_equal", "two_equal", "all_distinct")
@@ -156,8 +159,67 @@ def cyclic_losses(c_t, step_valid, labels, W, inv, K: int, use_for=True, use_bac
     return l_for, l_back, l_inv
 
 
-@register("tcmrl")
+@dataclass
+class TCMRLConfig(DistanceMetricConfig):
+    """TCMRL's fields (SPEC §4); L_Dm's come from ``DistanceMetricConfig``."""
+
+    w_r: float = 1.0
+    w_s: float = 1.0
+    w_cm: float = 1.0  # characteristic metric (Eq. 5-9)
+    w_cycl: float = 1.0  # cyclic interrelation (Eq. 10-15)
+    use_for: bool = True
+    use_back: bool = True
+    use_inv: bool = True
+    K: int = 16  # subtrajectory length of L_Cycl (Table 4)
+    est_steps: int = 64  # L_r/L_s on this many random steps of each sequence (0 = all; point robots: all 20)
+    cycl_windows: int = 64  # L_Cycl on this many random window starts per step (0 = all T-K+1)
+    cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
+    cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
+    cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
+
+    def check(self) -> None:
+        super().check()
+        if self.K < 2:
+            raise ConfigError(f"config field 'K' must be >= 2, got {self.K}")
+
+
+def _paper_ablations():
+    from tcmrl.paper import table3_ablations
+
+    return table3_ablations()
+
+
+def _paper_k():
+    from tcmrl.paper import table4_subtrajectory_length
+
+    return table4_subtrajectory_length()
+
+
+@register
 class TCMRL(ContextMethod):
+    name, paper_name = "tcmrl", "TCMRL"
+    Config = TCMRLConfig
+    # K per family from the paper's Appendix H.2
+    family_defaults = {"point-robot": dict(K=16), "sparse-point-robot": dict(K=32),
+                       "sparse-point-robot-pearl": dict(K=32), "point-robot-wind": dict(K=32),
+                       "cheetah-vel": dict(K=32), "hopper-rand-params": dict(K=64), "walker-rand-params": dict(K=8),
+                       "ant-goal": dict(K=32), "humanoid-dir": dict(K=4)}
+    # Table 3's ablations
+    variants = {
+        "full": {},
+        "no-cm": dict(w_cm=0.0),
+        "no-cycl": dict(w_cycl=0.0),
+        "no-for": dict(use_for=False),
+        "no-back": dict(use_back=False),
+        "no-inv": dict(use_inv=False),
+        "only-for": dict(use_back=False, use_inv=False),
+        "only-back": dict(use_for=False, use_inv=False),
+        "only-inv": dict(use_for=False, use_back=False),
+    }
+    paper_ablations = staticmethod(_paper_ablations)
+    swept_fields = {"K": ("Table 4: subtrajectory length K", _paper_k)}
+    in_quickstart = True
+
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)
         z, h, nh = cfg.latent, cfg.hidden, cfg.n_hidden

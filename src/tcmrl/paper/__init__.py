@@ -31,7 +31,7 @@ def _cells(name: str, column: str, cast=str) -> dict[tuple, tuple[float, float]]
 
 
 def table3_ablations() -> dict[tuple[str, str, str], tuple[float, float]]:
-    """(family, split, variant) -> (mean, ci95); variants named as ``tcmrl.config.VARIANTS``."""
+    """(family, split, variant) -> (mean, ci95); variants named as TCMRL's (``tcmrl.methods.tcmrl.TCMRL.variants``)."""
     return _cells("table3-ablations.csv", "variant")
 
 

@@ -167,3 +167,52 @@ class ActorCritic(nn.Module):
 
     def update_targets(self, tau: float) -> None:
         polyak_(self.vf_target, self.vf, tau)
+
+
+class BRACSAC:
+    """The backbone's whole update on one meta-batch (Algorithm 1, steps 4-5), around the main optimiser.
+
+    ``losses`` trains the dual critic (its own optimiser, ``dual_iters`` steps) and returns the SAC losses
+    for the main optimiser's backward; after the main step, ``after_step`` moves alpha toward the target
+    divergence and the V target toward V. A second backbone (GENTLE's TD3+BC, BASELINES.md E9) is a class
+    with the same three methods beside this one.
+    """
+
+    def __init__(self, ac: ActorCritic, cfg):
+        from tcmrl.optim import Adam
+
+        self.ac, self.cfg = ac, cfg
+        self.opt_dual = Adam(ac.dual.parameters(), cfg.dual_lr)
+        self.opt_alpha = Adam([ac.alpha], cfg.alpha_lr)
+
+    def optimisers(self) -> dict:
+        return {"opt_dual": self.opt_dual, "opt_alpha": self.opt_alpha}
+
+    def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict]:
+        """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z)."""
+        cfg, ac = self.cfg, self.ac
+        B, n = rl["obs"].shape[:2]
+        c_rl = c_task.detach()[:, None, :].expand(B, n, c_task.shape[-1])  # the RL losses never train e
+        flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
+        sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
+        a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
+        logs, pi_out = {}, None
+        self._div = None
+        if cfg.brac or cfg.train_dual_without_brac:
+            a_shared = None
+            if not cfg.dual_fresh_samples:  # one policy sample serves D and the actor loss (sessions 1-3)
+                pi_out = ac.pi(sc, generator=generator)
+                a_shared = pi_out[0].detach()
+            self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=a_shared)
+            logs["divergence"] = self._div.item()
+        loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out)
+        logs.update(rl_logs)
+        return loss, logs
+
+    def after_step(self, logs: dict) -> None:
+        cfg = self.cfg
+        if cfg.brac:  # alpha rises when the divergence exceeds its target
+            # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂
+            self.ac.adapt_alpha(logs.get("divergence_pi", self._div), cfg, self.opt_alpha)
+            logs["alpha"] = self.ac.alpha_used(cfg).item()
+        self.ac.update_targets(cfg.tau)

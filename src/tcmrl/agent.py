@@ -1,0 +1,104 @@
+"""A trained agent: the encoder, the method's modules and the actor-critic, rebuilt from a run.
+
+``Agent.load(run_dir)`` reads ``config.json``, ``split.json`` and ``checkpoint.pt`` (weights only):
+no dataset is read and nothing is written, so a run directory copied to another machine can be
+meta-tested there (``evaluation.meta_test(agent, family, tasks)``). ``Agent.build(cfg, obs_dim,
+act_dim)`` makes the untrained agent that the Trainer starts from.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import torch
+
+from tcmrl.config import TrainConfig, load_config
+from tcmrl.context import infer
+from tcmrl.errors import ConfigError
+from tcmrl.methods import ContextMethod, get_method
+from tcmrl.nets import ContextEncoder
+from tcmrl.rl import ActorCritic
+
+CHECKPOINT = "checkpoint.pt"
+SPLIT = "split.json"  # the family's task split of the run's dataset: {"seed", "split", "test_tasks"}
+
+
+@dataclass
+class Agent:
+    cfg: TrainConfig
+    encoder: ContextEncoder
+    method: ContextMethod
+    ac: ActorCritic
+
+    @classmethod
+    def build(cls, cfg: TrainConfig, obs_dim: int, act_dim: int) -> Agent:
+        with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
+            torch.manual_seed(cfg.seed)
+            encoder = ContextEncoder.from_config(cfg, obs_dim, act_dim)
+            ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
+            method = get_method(cfg.method)(cfg, obs_dim, act_dim)
+        return cls(cfg, encoder, method, ac)
+
+    @classmethod
+    def load(cls, run_dir: str) -> Agent:
+        """The agent of ``run_dir`` at its last checkpoint."""
+        from tcmrl.envs import get_family
+
+        cfg = load_config(os.path.join(run_dir, "config.json"))
+        fam = get_family(cfg.family, **read_split(run_dir, cfg))
+        agent = cls.build(cfg, fam.obs_dim, fam.act_dim)
+        st = read_checkpoint(run_dir)
+        try:
+            agent.load_state(st)
+        except Exception as e:
+            raise ConfigError(f"{os.path.join(run_dir, CHECKPOINT)}: does not fit config.json "
+                              f"({type(e).__name__}: {e})") from None
+        agent.step = int(st["step"])
+        return agent
+
+    def modules(self) -> dict:
+        return {"encoder": self.encoder, "ac": self.ac, "method": self.method}
+
+    def load_state(self, st: dict) -> None:
+        for k, mod in self.modules().items():
+            mod.load_state_dict(st[k])
+        self.method.load_extra_state(st.get("method_extra", {}))
+
+    @property
+    def latent(self) -> int:
+        return self.encoder.latent
+
+    @torch.no_grad()
+    def context(self, fields: dict, mask: torch.Tensor, dims) -> torch.Tensor:
+        """The context of offline transitions (``tcmrl.context.infer``), without encoder noise."""
+        return infer(self.encoder, self.method, fields, mask, dims)[1]
+
+    @torch.no_grad()
+    def act(self, obs, c: torch.Tensor, deterministic: bool = False, generator=None) -> torch.Tensor:
+        return self.ac.act(torch.cat([torch.as_tensor(obs), c], -1), deterministic, generator)
+
+
+def read_checkpoint(run_dir: str) -> dict:
+    path = os.path.join(run_dir, CHECKPOINT)
+    if not os.path.exists(path):
+        raise ConfigError(f"{run_dir}: no {CHECKPOINT} (not trained yet?)")
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as e:
+        raise ConfigError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from None
+
+
+def read_split(run_dir: str, cfg: TrainConfig) -> dict:
+    """``get_family`` arguments of the run's task split: from ``split.json`` (written by the Trainer), or,
+    for runs made before it existed, from the dataset file's attributes."""
+    path = os.path.join(run_dir, SPLIT)
+    if os.path.exists(path):
+        with open(path) as fh:
+            sp = json.load(fh)
+    else:
+        from tcmrl.data.storage import read_split as dataset_split
+
+        sp = dataset_split(cfg.data)
+    return {"seed": int(sp.get("seed", 0)), "split": str(sp.get("split", "random"))}

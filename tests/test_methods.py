@@ -1,0 +1,248 @@
+"""The method seam (issue 11): one harness over every registered method, the seam's guarantees, and the
+unit cases of BASELINES.md for CSRO (§2) and UNICORN (§4)."""
+
+import ast
+import json
+import math
+import os
+import pathlib
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from tcmrl.agent import Agent
+from tcmrl.config import load_config, make_train_config
+from tcmrl.data import collect
+from tcmrl.methods import METHODS, get_method
+from tcmrl.train import Trainer
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory):
+    return collect("point-robot", "quick", out_dir=str(tmp_path_factory.mktemp("d")), progress=False)
+
+
+def _cfg(data, method, **kw):
+    return make_train_config("point-robot", method, preset="tiny", data=data, **{"steps": 20, **kw})
+
+
+# -- the seam ------------------------------------------------------------------------------------
+
+
+def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
+    """TCMRL's and FOCAL's logs of three steps equal, bit for bit, those of the code before the refactor
+    (tests/golden/make_method_losses.py, run at the commit before it)."""
+    sys.path.insert(0, str(ROOT / "tests" / "golden"))
+    from make_method_losses import CASES, logs_of
+
+    want = json.loads((ROOT / "tests" / "golden" / "method_losses.json").read_text())
+    for method, brac in CASES:
+        got = logs_of(data_file, method, brac, str(tmp_path / f"{method}{brac}"))
+        for step, (g, w) in enumerate(zip(got, want[f"{method}-brac{int(brac)}"])):
+            assert set(g) == set(w), (method, brac)
+            for k, v in w.items():
+                assert float(g[k]).hex() == v, (method, brac, step, k, g[k], float.fromhex(v))
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_every_method_resumes_loads_evaluates_and_round_trips(method, data_file, tmp_path):
+    from tcmrl.analysis.landscape import landscape
+    from tcmrl.evaluation import evaluate_run
+
+    cfg = lambda steps: _cfg(data_file, method, steps=steps, checkpoint_every=10, brac=True)  # noqa: E731
+    full = Trainer(cfg(20), str(tmp_path / "full"))
+    full.fit(progress=False)
+    Trainer(cfg(10), str(tmp_path / "part")).fit(progress=False)
+    resumed = Trainer(cfg(20), str(tmp_path / "part"), resume=True)
+    assert resumed.step == 10
+    resumed.fit(progress=False)
+    for name, mod in full.agent.modules().items():  # bit-identical resume, the method's own state included
+        for (k, v), (_, w) in zip(mod.state_dict().items(), resumed.agent.modules()[name].state_dict().items()):
+            assert torch.equal(v, w), (name, k)
+    assert json.dumps(full.method.extra_state(), default=str) == json.dumps(resumed.method.extra_state(), default=str)
+    # config.json round-trips, the method's block and variant included
+    saved = json.loads((tmp_path / "full" / "config.json").read_text())
+    assert saved["method"] == method and saved["variant"] == "full" and isinstance(saved["method_config"], dict)
+    assert load_config(str(tmp_path / "full" / "config.json")) == cfg(20)
+    # the agent loads from the run alone: same weights, same contexts and actions as the trainer's
+    agent = Agent.load(str(tmp_path / "full"))
+    assert agent.step == 20
+    for name, mod in agent.modules().items():
+        for (k, v), (_, w) in zip(mod.state_dict().items(), full.agent.modules()[name].state_dict().items()):
+            assert torch.equal(v, w), (name, k)
+    res = evaluate_run(str(tmp_path / "full"), splits=("test",), offline=True)
+    assert np.isfinite(res["ood"]["return"]) and np.isfinite(res["ood"]["offline_context_return"])
+    # the landscape leaves the method's own state untouched
+    before = {k: v.clone() for k, v in full.method.state_dict().items()}
+    ls = landscape(str(tmp_path / "full"), grid=3, n_batches=1)
+    assert np.isfinite(ls["loss_center"])
+    after = Agent.load(str(tmp_path / "full")).method.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+@pytest.mark.parametrize("method", sorted(METHODS))
+def test_cli_train_every_method_and_its_help(method, data_file, tmp_path, capsys):
+    from tcmrl.cli import main
+
+    run = str(tmp_path / "r")
+    assert main(["train", "--family", "point-robot", "--method", method, "--data", data_file, "--out", run,
+                 "--steps", "2", "--preset", "tiny", "--quiet"]) == 0
+    # --config reruns a saved run, --set changes it, --print-config shows the result without training
+    capsys.readouterr()
+    assert main(["train", "--config", os.path.join(run, "config.json"), "--set", "lr=1e-3", "--print-config"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["lr"] == 1e-3 and printed["method"] == method
+    with pytest.raises(SystemExit):
+        main(["train", "--method", method, "--help"])
+    out = capsys.readouterr().out
+    assert f"method '{method}'" in out
+    for f in get_method(method).field_names():
+        assert f in out
+
+
+def test_method_fields_are_set_like_any_other_and_checked(data_file):
+    from tcmrl.errors import ConfigError
+
+    c = make_train_config("point-robot", "csro", text_overrides={"w_club": "5", "lr": "1e-3"})
+    assert c.m.w_club == 5.0 and c.lr == 1e-3
+    with pytest.raises(ConfigError, match="unknown field 'K'.*method 'csro'"):
+        make_train_config("point-robot", "csro", K=8)  # K is TCMRL's
+    with pytest.raises(ConfigError, match="field 'w_club' must be float"):
+        make_train_config("point-robot", "csro", text_overrides={"w_club": "big"})
+    with pytest.raises(ConfigError, match="unknown variant 'no-cm' of method 'focal'"):
+        make_train_config("point-robot", "focal", variant="no-cm")
+    # per-family defaults: the source's latent sizes and weights (BASELINES.md §10)
+    assert make_train_config("hopper-rand-params", "unicorn").latent == 40
+    assert make_train_config("walker-rand-params", "csro").latent == 40
+    assert make_train_config("cheetah-vel", "csro").m.w_club == 10.0
+    assert make_train_config("cheetah-vel", "tcmrl").m.K == 32
+    for cls in METHODS.values():
+        cls.check_declarations()
+        assert cls.paper_name
+
+
+def _method_name_uses(path: pathlib.Path, names: set[str]) -> list[str]:
+    """String constants equal to a method name where code would branch or key on it: comparisons, dict
+    keys, container elements, defaults and keyword arguments named ``method``."""
+    tree = ast.parse(path.read_text())
+    hits = []
+
+    def check(node, why):
+        if isinstance(node, ast.Constant) and node.value in names:
+            hits.append(f"{path.name}:{node.lineno} {why} {node.value!r}")
+
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Compare):
+            for c in [node.left, *node.comparators]:
+                check(c, "compares")
+        elif isinstance(node, ast.Dict):
+            for k in node.keys:
+                check(k, "keys a dict on")
+        elif isinstance(node, (ast.List, ast.Tuple, ast.Set)):
+            for e in node.elts:
+                check(e, "lists")
+        elif isinstance(node, ast.keyword) and node.arg == "method":
+            check(node.value, "passes")
+        elif isinstance(node, ast.arguments):
+            for d in [*node.defaults, *node.kw_defaults]:
+                check(d, "defaults to")
+        elif isinstance(node, ast.Call) and getattr(node.func, "id", getattr(node.func, "attr", "")) in (
+                "make_train_config", "get_method"):
+            for a in node.args:
+                check(a, "calls with")
+    return hits
+
+
+def test_no_method_is_named_outside_methods():
+    src = ROOT / "src" / "tcmrl"
+    hits = [h for p in sorted(src.rglob("*.py")) if "methods" not in p.relative_to(src).parts
+            for h in _method_name_uses(p, set(METHODS))]
+    assert not hits, hits
+    # the check itself finds such uses
+    probe = ROOT / "tests" / "golden" / "make_method_losses.py"
+    assert _method_name_uses(probe, set(METHODS))
+
+
+# -- CSRO (BASELINES.md §2) -----------------------------------------------------------------------------
+
+
+def test_csro_club_unit_case():
+    from tcmrl.methods.csro import club_terms, psi_loss
+
+    z, mu, var = (torch.tensor([[[0.0], [2.0]]]), torch.tensor([[[0.0], [2.0]]]), torch.ones(1, 2, 1))
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    p, n = club_terms(z, mu, var, mask)
+    assert p.item() == 0.0 and n.item() == -2.0 and (p - n).item() == 2.0
+    assert psi_loss(z, mu, var, mask).item() == 0.0
+
+
+def test_csro_negative_term_by_moments_equals_the_double_loop():
+    from tcmrl.methods.csro import club_terms
+
+    g = torch.Generator().manual_seed(0)
+    B, T, d = 3, 7, 4
+    z = torch.randn(B, T, d, generator=g, requires_grad=True)
+    mu = torch.randn(B, T, d, generator=g)
+    var = torch.rand(B, T, d, generator=g) + 0.3
+    mask = torch.rand(B, T, generator=g) > 0.2
+    _, n = club_terms(z, mu, var, mask)
+    (gz,) = torch.autograd.grad(n, z)
+    total, count = 0.0, 0
+    for b in range(B):  # the reference's O(T^2) form: every (i, j) of one task's valid transitions
+        valid = [t for t in range(T) if mask[b, t]]
+        for i in valid:
+            for dd in range(d):
+                total = total + sum((z[b, j, dd] - mu[b, i, dd]) ** 2 for j in valid) / len(valid) / var[b, i, dd]
+                count += 1
+    n_loop = -total / count
+    (gz_loop,) = torch.autograd.grad(n_loop, z)
+    assert n.item() == pytest.approx(n_loop.item(), rel=1e-5)
+    assert torch.allclose(gz, gz_loop, atol=1e-6)
+
+
+def test_csro_variance_is_bounded(data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, "csro"), str(tmp_path / "c"))
+    _, var = tr.method.q_psi(torch.randn(50, 2) * 100, torch.randn(50, 2) * 100)
+    assert var.min() > 0.31 and var.max() < 1.32
+    logs = tr.train_step()
+    assert {"L_psi", "L_club", "L_Dm"} <= set(logs)
+
+
+# -- UNICORN (BASELINES.md §4) ----------------------------------------------------------------------
+
+
+def test_unicorn_unit_cases():
+    from tcmrl.methods.focal import focal_code_loss
+    from tcmrl.methods.unicorn import gaussian_nll, soft_bound
+    from tcmrl.nets import ContextEncoder
+
+    g = torch.Generator().manual_seed(1)
+    m, y = torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g)
+    mask = torch.ones(6, dtype=torch.bool)
+    assert gaussian_nll(m, torch.zeros(6, 3), y, mask).item() == pytest.approx(0.5 * ((m - y) ** 2).mean().item())
+    assert soft_bound(torch.zeros(3), torch.full((3,), -10.0), torch.full((3,), 10.0)).abs().max() < 1e-4
+    c = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    assert focal_code_loss(c, torch.tensor([0, 1])).item() == pytest.approx(1 / 1.1 / 1.001, rel=1e-6)
+    c3 = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    assert focal_code_loss(c3, torch.tensor([0, 1, 0])).item() == pytest.approx(
+        math.sqrt(1e-3) / 1.001 + 2 / 1.1 / 2.001, rel=1e-6)
+    enc = ContextEncoder(2, 2, 5, 16, 2, "tanh", "learned_var")
+    with torch.no_grad():
+        enc.log_var.fill_(math.log(0.01))
+    assert torch.allclose(enc.variance(), torch.full((5,), 0.1))
+    x = [torch.randn(4, 2), torch.randn(4, 2), torch.randn(4, 1), torch.randn(4, 2)]
+    assert torch.equal(enc(*x), enc(*x))  # no generator: no noise (contexts for acting)
+    assert not torch.equal(enc(*x, generator=torch.Generator().manual_seed(0)), enc(*x))
+
+
+def test_unicorn_trains_the_encoder_variance(data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, "unicorn"), str(tmp_path / "u"))
+    assert tr.encoder.noise == "learned_var"
+    before = tr.encoder.log_var.detach().clone()
+    logs = tr.train_step()
+    assert {"L_Dm", "NLL_s", "NLL_r"} <= set(logs)
+    assert not torch.equal(before, tr.encoder.log_var)
