@@ -1,5 +1,5 @@
 """The method seam (issue 11): one harness over every registered method, the seam's guarantees, and the
-unit cases of BASELINES.md for CSRO (§2) and UNICORN (§4)."""
+unit cases of BASELINES.md for CSRO (§2), UNICORN (§4) and ER-TRL (§7)."""
 
 import ast
 import json
@@ -76,7 +76,7 @@ def test_every_method_resumes_loads_evaluates_and_round_trips(method, data_file,
             assert torch.equal(v, w), (name, k)
     res = evaluate_run(str(tmp_path / "full"), splits=("test",), offline=True)
     assert np.isfinite(res["ood"]["return"]) and np.isfinite(res["ood"]["offline_context_return"])
-    # the landscape leaves the method's own state untouched
+    # the landscape leaves the method's own state (ER-TRL's GAN) untouched
     before = {k: v.clone() for k, v in full.method.state_dict().items()}
     ls = landscape(str(tmp_path / "full"), grid=3, n_batches=1)
     assert np.isfinite(ls["loss_center"])
@@ -119,6 +119,7 @@ def test_method_fields_are_set_like_any_other_and_checked(data_file):
     assert make_train_config("hopper-rand-params", "unicorn").latent == 40
     assert make_train_config("walker-rand-params", "csro").latent == 40
     assert make_train_config("cheetah-vel", "csro").m.w_club == 10.0
+    assert make_train_config("hopper-rand-params", "ertrl").m.w_ent == 5.0
     assert make_train_config("cheetah-vel", "tcmrl").m.K == 32
     for cls in METHODS.values():
         cls.check_declarations()
@@ -246,3 +247,51 @@ def test_unicorn_trains_the_encoder_variance(data_file, tmp_path):
     logs = tr.train_step()
     assert {"L_Dm", "NLL_s", "NLL_r"} <= set(logs)
     assert not torch.equal(before, tr.encoder.log_var)
+
+
+# -- ER-TRL (BASELINES.md §7) --------------------------------------------------------------------------
+
+
+def test_ertrl_entropy_and_gan_unit_cases():
+    import torch.nn.functional as F
+
+    from tcmrl.methods.ertrl import gaussian_entropy
+
+    h = gaussian_entropy(torch.tensor([[-1.0], [1.0]]))
+    assert h.item() == pytest.approx(0.5 * math.log(2 * math.pi * math.e * 2.00001), abs=1e-5)
+    assert h.item() == pytest.approx(1.76551, abs=1e-5)
+    logit = torch.zeros(8)  # D = 0.5 everywhere
+    l_d = F.binary_cross_entropy_with_logits(logit, torch.ones(8)) + F.binary_cross_entropy_with_logits(
+        logit, torch.zeros(8))
+    assert l_d.item() == pytest.approx(2 * math.log(2)) and F.binary_cross_entropy_with_logits(
+        logit, torch.ones(8)).item() == pytest.approx(math.log(2))
+
+
+def test_ertrl_makes_five_gan_steps_and_the_entropy_leaves_g_alone(data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, "ertrl"), str(tmp_path / "e"))
+    m = tr.method
+    steps = {"g": 0, "d": 0}
+    for key, opt in (("g", m.opt_g), ("d", m.opt_d)):
+        orig = opt.step
+
+        def counted(orig=orig, key=key):
+            steps[key] += 1
+            orig()
+        opt.step = counted
+    g_before = {k: v.clone() for k, v in m.G.state_dict().items()}
+    batch = tr.context_batch(*tr.sample())
+    loss, logs = m.loss(batch)
+    assert steps == {"g": 5, "d": 5} and {"L_D", "L_G", "L_ent", "L_Dm"} <= set(logs)
+    g_after_gan = {k: v.clone() for k, v in m.G.state_dict().items()}
+    assert any(not torch.equal(g_before[k], g_after_gan[k]) for k in g_before)  # the GAN steps trained G
+    for p in m.G.parameters():
+        p.grad = None
+    loss.backward()
+    assert all(p.grad is None for p in m.G.parameters())  # L_ent's gradient reaches the encoder, not G
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in tr.encoder.parameters())
+    m.loss(tr.context_batch(*tr.sample()))
+    assert steps == {"g": 10, "d": 10}
+    nb = tr.context_batch(*tr.sample())
+    nb.train = False  # e.g. the landscape: the loss only, no GAN steps
+    m.loss(nb)
+    assert steps == {"g": 10, "d": 10}
