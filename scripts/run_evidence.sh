@@ -18,7 +18,9 @@ case "$lane" in
   E) grids="cheetah-vel-v2-tcmrl" ;;
   F) grids="cheetah-vel-v2-focal" ;;
   G) grids="point-robot-baselines-s0 point-robot-baselines-s1 point-robot-baselines-s2" ;;
-  *) echo "lane must be A, B, C, D, E, F or G" >&2; exit 2 ;;
+  H) grids="point-robot-v2-s0 point-robot-baselines-s0 point-robot-v2-s1 point-robot-baselines-s1 point-robot-v2-s2
+            point-robot-baselines-s2" ;;  # D and G interleaved by seed (session 5's order)
+  *) echo "lane must be A, B, C, D, E, F, G or H" >&2; exit 2 ;;
 esac
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"

@@ -295,3 +295,51 @@ def test_ertrl_makes_five_gan_steps_and_the_entropy_leaves_g_alone(data_file, tm
     nb.train = False  # e.g. the landscape: the loss only, no GAN steps
     m.loss(nb)
     assert steps == {"g": 10, "d": 10}
+
+
+# -- a trained policy to act with (issue 13, 1) ----------------------------------------------------------
+
+
+def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
+    """``tcmrl.load_run`` acting in Algorithm 2's loop by hand gives ``tcmrl evaluate``'s returns."""
+    import tcmrl
+    from tcmrl.cli import main
+    from tcmrl.envs import get_family
+    from tcmrl.evaluation import evaluate_run
+    from tcmrl.rollout import vector_step
+
+    run = str(tmp_path / "r")
+    Trainer(_cfg(data_file, "tcmrl", steps=5), run).fit(progress=False)
+    res = evaluate_run(run, splits=("test",))["ood"]
+    fam = get_family("point-robot")
+    ids = fam.test_tasks
+    policy = tcmrl.load_run(run)  # what a user writes: Algorithm 2 by hand, 2 adaptation episodes + 1
+    policy.reset(len(ids))
+    H, rng = fam.horizon, np.random.default_rng(0)  # evaluate's seed 0 draws reset seeds and random actions
+    venv = fam.make_vector_env(ids)
+    for episode in range(3):
+        final = episode == 2
+        fixed = policy.context() if final else None
+        obs, _ = venv.reset(seed=int(rng.integers(2**31)))
+        total = np.zeros(len(ids))
+        for _ in range(H):
+            a = policy.act(obs, deterministic=final, context=fixed)
+            if not final:
+                explore = policy.count().numpy() < H  # t_r = one horizon of random actions
+                a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
+            nxt_obs, nxt, r, _, _, _ = vector_step(venv, a)
+            if not final:
+                policy.observe(obs, a, r, nxt)
+            total += r
+            obs = nxt_obs
+    venv.close()
+    assert policy.count().tolist() == [2 * H] * len(ids)
+    np.testing.assert_allclose(total, res["per_task_return"], atol=1e-3)
+    # the same through the command: per-episode returns per task, the mean equal to evaluate's
+    capsys.readouterr()
+    assert main(["rollout", run, "--episodes", "3"]) == 0
+    out = capsys.readouterr().out
+    mean = float(out.strip().splitlines()[-1].split()[-1])
+    assert mean == pytest.approx(res["return"], abs=0.01)
+    assert main(["rollout", run, "--task", "9999"]) == 2
+    assert main(["rollout", run, "--gif", str(tmp_path / "x.gif")]) == 2  # point robots have no renderer

@@ -240,8 +240,9 @@ def test_k_is_refused_before_allocating_and_ignored_by_methods_without_it(data_f
     with pytest.raises(ConfigError, match=r"needs ~[0-9.]+ GiB for the encoder alone"):
         Trainer(cfg, str(tmp_path / "t"))
     assert not (tmp_path / "t" / "checkpoint.pt").exists()
-    # FOCAL has no K: its sequences stay one trajectory long whatever K says
-    tr = Trainer(_cfg(data_file, "focal", K=1_000_000), str(tmp_path / "f"))
-    assert tr.concat == 1
+    # FOCAL has no K (it is TCMRL's field): refused, naming FOCAL's fields; its sequences are one trajectory
+    with pytest.raises(ConfigError, match="unknown field 'K'.*method 'focal'"):
+        _cfg(data_file, "focal", K=1_000_000)
+    assert Trainer(_cfg(data_file, "focal"), str(tmp_path / "f")).concat == 1
     # TCMRL without L_Cycl needs no long sequences either
     assert Trainer(_cfg(data_file, K=1_000, w_cycl=0.0), str(tmp_path / "n")).concat == 1

@@ -12,6 +12,7 @@ import json
 import os
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from tcmrl.config import TrainConfig, load_config
@@ -102,3 +103,56 @@ def read_split(run_dir: str, cfg: TrainConfig) -> dict:
 
         sp = dataset_split(cfg.data)
     return {"seed": int(sp.get("seed", 0)), "split": str(sp.get("split", "random"))}
+
+
+class MetaPolicy:
+    """A trained agent acting in n tasks at once, keeping each task's running context (paper Algorithm 2).
+
+    ``reset(n)`` forgets every task's transitions; ``act(obs)`` acts on the context of everything observed
+    so far in each task; ``observe(obs, action, reward, next_obs)`` adds one step of each task (``valid``:
+    which tasks have a step, e.g. after an early termination). ``context()`` is the current (n, z)
+    context. Nothing is read from a dataset: the context comes only from what is observed here.
+    """
+
+    def __init__(self, agent: Agent, seed: int = 0):
+        from tcmrl.context import RunningContext
+
+        self.agent = agent
+        self._running_cls = RunningContext
+        self.generator = torch.Generator().manual_seed(seed)
+        self.running = None
+
+    def reset(self, n: int, capacity: int = 1024) -> None:
+        self.running = self._running_cls(self.agent.method, n, capacity, self.agent.latent)
+
+    def _need(self):
+        if self.running is None:
+            raise ConfigError("MetaPolicy: call reset(n) before act/observe")
+        return self.running
+
+    def context(self) -> torch.Tensor:
+        return self._need().value()
+
+    def count(self) -> torch.Tensor:
+        """Transitions observed per task so far."""
+        return self._need().count()
+
+    def act(self, obs, deterministic: bool = False, context: torch.Tensor | None = None):
+        """Actions (n, act_dim) as a numpy array; ``context`` overrides the running one (e.g. held fixed)."""
+        c = self.context() if context is None else context
+        return self.agent.act(obs, c, deterministic, self.generator).numpy()
+
+    @torch.no_grad()
+    def observe(self, obs, action, reward, next_obs, valid=None) -> None:
+        from tcmrl.context import encode
+
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))  # noqa: E731
+        fields = {"obs": t(obs), "act": t(action), "ctx_rew": t(reward).reshape(-1, 1), "next_obs": t(next_obs)}
+        n = fields["obs"].shape[0]
+        v = torch.ones(n, dtype=torch.bool) if valid is None else torch.as_tensor(np.asarray(valid, bool))
+        self._need().add(encode(self.agent.encoder, fields), v)
+
+
+def load_run(run_dir: str, seed: int = 0) -> MetaPolicy:
+    """The meta-policy of a trained run (``Agent.load``): ``reset(n)``, ``act``, ``observe``."""
+    return MetaPolicy(Agent.load(run_dir), seed)

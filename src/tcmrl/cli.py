@@ -206,6 +206,40 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_rollout(args) -> int:
+    import numpy as np
+
+    from tcmrl.agent import Agent, read_split
+    from tcmrl.envs import get_family
+    from tcmrl.evaluation import meta_test, record_gif
+    from tcmrl.nets import matmul_precision
+
+    if args.episodes < 1:
+        raise TcmrlError(f"--episodes must be >= 1, got {args.episodes}")
+    agent = Agent.load(args.run)
+    cfg = agent.cfg
+    fam = get_family(cfg.family, **read_split(args.run, cfg))
+    tasks = args.task if args.task else list(fam.test_tasks)
+    for k in tasks:
+        fam.task_params(k)  # an unknown task id is one clear error
+    with matmul_precision(cfg.matmul_precision):
+        res = meta_test(agent, fam, tasks, args.episodes - 1, cfg.explore_steps, seed=args.seed)
+    t_r = fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps
+    print(f"{cfg.method} ({cfg.variant}) on {cfg.family}, step {agent.step}: {args.episodes} episode(s) per task, "
+          f"the first {t_r} steps random, the last deterministic on the adapted context (Algorithm 2)")
+    for k, rets in zip(res["task_ids"], res["episode_returns"]):
+        print(f"  task {int(k):3d} ({'test' if k in fam.test_tasks else 'train'}): "
+              + "  ".join(f"{r:8.2f}" for r in rets))
+    print(f"  mean of the last episode over {len(tasks)} task(s): {np.mean(res['final_return']):.2f}")
+    if args.gif:
+        import torch
+
+        ctx = torch.as_tensor(res["adapted_context"][:1])
+        n = record_gif(agent, fam, tasks[0], ctx, args.gif, seed=args.seed)
+        print(f"wrote {args.gif} ({n} frames, task {tasks[0]})")
+    return 0
+
+
 def cmd_bench(args) -> int:
     import json
 
@@ -340,6 +374,15 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.set_defaults(func=cmd_evaluate)
+
+    ro = sub.add_parser("rollout", help="act with a trained run in chosen tasks and print each episode's return")
+    ro.add_argument("run", help="run directory")
+    ro.add_argument("--task", type=int, action="append", help="task id (repeatable; default: the test tasks)")
+    ro.add_argument("--episodes", type=int, default=3, help="episodes per task, the last deterministic (default 3)")
+    ro.add_argument("--seed", type=int, default=0)
+    ro.add_argument("--gif", help="also write one deterministic episode of the first task as an animated GIF "
+                    "(MuJoCo families; off-screen GL via MUJOCO_GL, default egl)")
+    ro.set_defaults(func=cmd_rollout)
 
     b = sub.add_parser("bench", help="speed/memory benchmarks (train step, meta-testing)")
     bsub = b.add_subparsers(dest="bench_command", required=True, metavar="BENCH_COMMAND")

@@ -306,15 +306,14 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
 
 
 def _legacy_variant(cls, mcfg) -> str:
-    """The variant a flat (pre-seam) config was trained as: the first non-full variant whose switches all
-    hold, else "full"."""
-    base = cls.Config()
+    """The variant a flat (pre-seam) config was trained as: of the variants whose switches all hold, the
+    one with the most switches (only-inv over no-for), else "full"."""
+    best, n_best = "full", 0
     for name, changes in cls.variants.items():
         own = {k: v for k, v in changes.items() if k in cls.field_names()}
-        if name != "full" and own and all(getattr(mcfg, k) == v for k, v in own.items()) and any(
-                getattr(base, k) != v for k, v in own.items()):
-            return name
-    return "full"
+        if own and all(getattr(mcfg, k) == v for k, v in own.items()) and len(own) > n_best:
+            best, n_best = name, len(own)
+    return best
 
 
 def config_from_dict(raw: dict, where: str) -> TrainConfig:

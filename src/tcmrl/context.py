@@ -58,6 +58,10 @@ class RunningContext:
 
     def extend(self, c_t: torch.Tensor, valid: torch.Tensor) -> None:
         n = c_t.shape[1]
+        if self.k + n > self.c.shape[1]:  # grow (doubling): an online user may observe without bound
+            cap = max(2 * self.c.shape[1], self.k + n)
+            self.c = torch.cat([self.c, self.c.new_zeros(self.c.shape[0], cap - self.c.shape[1], self.c.shape[2])], 1)
+            self.m = torch.cat([self.m, self.m.new_zeros(self.m.shape[0], cap - self.m.shape[1])], 1)
         self.c[:, self.k:self.k + n] = c_t
         self.m[:, self.k:self.k + n] = valid.bool()
         self.k += n

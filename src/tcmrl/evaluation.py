@@ -16,32 +16,37 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from tcmrl.context import RunningContext, encode, rollout_fields
+from tcmrl.context import encode, rollout_fields
 from tcmrl.rollout import run_episodes
 
 
 @torch.no_grad()
 def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int = -1, seed: int = 0) -> dict:
-    """Online adaptation on ``task_ids`` (one batch). Returns per-task arrays (see module doc)."""
+    """Online adaptation on ``task_ids`` (one batch), with the agent's ``MetaPolicy``. Returns per-task
+    arrays (see module doc)."""
+    from tcmrl.agent import MetaPolicy
+
     task_ids = [int(i) for i in task_ids]
     n, H = len(task_ids), fam.horizon
     t_r = H if explore_steps < 0 else explore_steps
     rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
+    policy = MetaPolicy(agent, seed)
+    policy.reset(n, adapt_episodes * H + 1)
+    running = policy.running
     venv = fam.make_vector_env(task_ids)
-    running = RunningContext(agent.method, n, adapt_episodes * H + 1, agent.latent)
     ep_returns, ep_contexts, ep_lengths = [], [], []
     for e in range(adapt_episodes + 1):
         final = e == adapt_episodes
-        adapted = running.value()  # the final episode acts on every adaptation transition, unchanged
+        adapted = policy.context()  # the final episode acts on every adaptation transition, unchanged
 
         def act(obs, t, traj):
             if final:
-                return agent.act(obs, adapted, deterministic=True, generator=gen).numpy()
+                return policy.act(obs, deterministic=True, context=adapted)
             if t > 0:  # add the previous step's transition to the running context
-                running.add(encode(agent.encoder, rollout_fields(traj, t - 1)), torch.as_tensor(traj["mask"][:, t - 1]))
-            a = agent.act(obs, running.value(), generator=gen).numpy()
-            explore = running.count().numpy() < t_r
+                policy.observe(*(traj[k][:, t - 1] for k in ("observations", "actions", "rewards",
+                                                              "next_observations")), valid=traj["mask"][:, t - 1])
+            a = policy.act(obs)
+            explore = policy.count().numpy() < t_r
             a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
             return a
 
@@ -51,7 +56,7 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
         ep_contexts.append(agent.method.aggregate(c_ep, m, 1).numpy())
         ep_returns.append(traj["rewards"].sum(1))
         ep_lengths.append(traj["lengths"])
-        if not final:
+        if not final:  # the step-wise contexts of this episode give way to the whole episode, last step included
             running.rollback()
             running.extend(c_ep, m)
             running.commit()
@@ -148,3 +153,40 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
         np.savez(fh, **arrays)  # a file object: np.savez would append ".npz" to a name
     write_json(os.path.join(out_dir, "results.json"), results)
     return results
+
+
+def record_gif(agent, fam, task_id: int, context: torch.Tensor, path: str, seed: int = 0, every: int = 2) -> int:
+    """One deterministic episode of ``task_id`` acting on ``context`` (1, z), rendered off-screen and written
+    as an animated GIF (Pillow); returns the number of frames. MuJoCo families only; off-screen GL comes
+    from ``MUJOCO_GL`` (default here: egl)."""
+    import os
+
+    from tcmrl.errors import ConfigError
+    from tcmrl.files import atomic_path
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        env = fam.make_env(int(task_id), render_mode="rgb_array")
+    except TypeError:
+        raise ConfigError(f"--gif: family '{fam.name}' has no renderer (MuJoCo families only)") from None
+    try:
+        obs, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        for t in range(fam.horizon):
+            a = agent.act(obs[None].astype(np.float32), context, deterministic=True).numpy()[0]
+            obs, _, term, trunc, _ = env.step(a)
+            if t % every == 0:
+                frames.append(env.render())
+            if term or trunc:
+                break
+    except Exception as e:  # no GL platform: one line that says which variable to set
+        raise ConfigError(f"--gif: off-screen rendering failed ({type(e).__name__}: {e}); set MUJOCO_GL to "
+                          "egl or osmesa (and install its library)") from None
+    finally:
+        env.close()
+    from PIL import Image
+
+    imgs = [Image.fromarray(f) for f in frames]
+    with atomic_path(path) as tmp:
+        imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=40 * every, loop=0)
+    return len(imgs)
