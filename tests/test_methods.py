@@ -78,8 +78,10 @@ def test_every_method_resumes_loads_evaluates_and_round_trips(method, data_file,
     assert np.isfinite(res["ood"]["return"]) and np.isfinite(res["ood"]["offline_context_return"])
     # the landscape leaves the method's own state (ER-TRL's GAN) untouched
     before = {k: v.clone() for k, v in full.method.state_dict().items()}
+    files = {p: p.read_bytes() for p in (tmp_path / "full").iterdir() if p.is_file()}
     ls = landscape(str(tmp_path / "full"), grid=3, n_batches=1)
     assert np.isfinite(ls["loss_center"])
+    assert {p: p.read_bytes() for p in (tmp_path / "full").iterdir() if p.is_file()} == files  # it only reads
     after = Agent.load(str(tmp_path / "full")).method.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
 
@@ -343,3 +345,35 @@ def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
     assert mean == pytest.approx(res["return"], abs=0.01)
     assert main(["rollout", run, "--task", "9999"]) == 2
     assert main(["rollout", run, "--gif", str(tmp_path / "x.gif")]) == 2  # point robots have no renderer
+
+
+def test_a_moved_run_finds_its_data_refuses_another_and_evaluate_only_reads(data_file, tmp_path, capsys):
+    import shutil
+
+    from tcmrl.cli import main
+
+    work = tmp_path / "work"
+    (work / "datasets").mkdir(parents=True)
+    shutil.copy(data_file, work / "datasets" / "d.h5")
+    cwd = os.getcwd()
+    try:  # trained from inside "work" with a relative --data path
+        os.chdir(work)
+        Trainer(_cfg("datasets/d.h5", "focal", steps=3), "runs/r").fit(progress=False)
+    finally:
+        os.chdir(cwd)
+    info = json.loads((work / "runs" / "r" / "run.json").read_text())
+    assert info["data"]["relative_to_run"] == "../../datasets/d.h5" and info["starts"][0]["versions"]["torch"]
+    moved = tmp_path / "elsewhere"
+    shutil.move(str(work), moved)  # run and data moved together: found through the run-relative path
+    run = str(moved / "runs" / "r")
+    before = {p.name: p.read_bytes() for p in (moved / "runs" / "r").iterdir() if p.is_file()}
+    assert main(["evaluate", run]) == 0
+    after = {p.name: p.read_bytes() for p in (moved / "runs" / "r").iterdir() if p.is_file()}
+    assert after == before  # evaluate writes only eval/
+    other = collect("point-robot", "quick", out_dir=str(tmp_path / "o"), progress=False, n_traj=2)
+    capsys.readouterr()
+    assert main(["evaluate", run, "--data", other]) == 2
+    assert "not the dataset" in capsys.readouterr().err
+    os.remove(moved / "datasets" / "d.h5")
+    assert main(["evaluate", run]) == 2
+    assert "cannot find its dataset" in capsys.readouterr().err

@@ -24,6 +24,7 @@ from tcmrl.rl import ActorCritic
 
 CHECKPOINT = "checkpoint.pt"
 SPLIT = "split.json"  # the family's task split of the run's dataset: {"seed", "split", "test_tasks"}
+RUN_INFO = "run.json"  # where the run's data is and where the run came from (``write_run_info``)
 
 
 @dataclass
@@ -91,6 +92,56 @@ def read_checkpoint(run_dir: str) -> dict:
         raise ConfigError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from None
 
 
+def write_run_info(run_dir: str, data_path: str, resumed: bool) -> None:
+    """``run.json``: the dataset as an absolute path, a path relative to the run and a content fingerprint
+    (so a moved run still finds its data, and a different file is refused), and the provenance of every
+    start of the run (versions, git commit, command line)."""
+    from tcmrl.data.storage import fingerprint
+    from tcmrl.files import write_json
+    from tcmrl.provenance import provenance
+
+    path = os.path.join(run_dir, RUN_INFO)
+    info = {}
+    if resumed and os.path.exists(path):
+        try:
+            with open(path) as fh:
+                info = json.load(fh)
+        except (OSError, ValueError):
+            info = {}
+    absolute = os.path.abspath(data_path)
+    info["data"] = {"path": data_path, "absolute": absolute, "relative_to_run": os.path.relpath(absolute, run_dir),
+                    "fingerprint": fingerprint(absolute)}
+    info.setdefault("starts", []).append(provenance())
+    write_json(path, info)
+
+
+def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) -> str:
+    """The run's dataset file: ``override`` if given, else the first of the configured path, its absolute
+    path and its path relative to the run that exists and has the recorded content (``run.json``)."""
+    from tcmrl.data.storage import fingerprint
+
+    info = {}
+    try:
+        with open(os.path.join(run_dir, RUN_INFO)) as fh:
+            info = json.load(fh).get("data", {})
+    except (OSError, ValueError, AttributeError):
+        pass
+    want = info.get("fingerprint")
+    if override:
+        if not os.path.isfile(override):
+            raise ConfigError(f"--data {override}: no such dataset file")
+        if want and fingerprint(override) != want:
+            raise ConfigError(f"--data {override}: not the dataset run {run_dir} was trained on (content differs)")
+        return override
+    candidates = [cfg.data, info.get("absolute"),
+                  os.path.join(run_dir, info["relative_to_run"]) if info.get("relative_to_run") else None]
+    for c in dict.fromkeys(c for c in candidates if c):
+        if os.path.isfile(c) and (not want or fingerprint(c) == want):
+            return c
+    raise ConfigError(f"{run_dir}: cannot find its dataset (tried {', '.join(c for c in candidates if c)}); "
+                      "pass --data PATH")
+
+
 def read_split(run_dir: str, cfg: TrainConfig) -> dict:
     """``get_family`` arguments of the run's task split: from ``split.json`` (written by the Trainer), or,
     for runs made before it existed, from the dataset file's attributes."""
@@ -101,7 +152,7 @@ def read_split(run_dir: str, cfg: TrainConfig) -> dict:
     else:
         from tcmrl.data.storage import read_split as dataset_split
 
-        sp = dataset_split(cfg.data)
+        sp = dataset_split(resolve_data(run_dir, cfg))
     return {"seed": int(sp.get("seed", 0)), "split": str(sp.get("split", "random"))}
 
 

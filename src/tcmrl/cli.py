@@ -195,7 +195,7 @@ def _default_method() -> str:
 def cmd_evaluate(args) -> int:
     from tcmrl.evaluation import evaluate_run
 
-    res = evaluate_run(args.run, seed=args.seed, offline=args.offline)
+    res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data)
     for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
         r = res[tag]
         curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
@@ -289,7 +289,7 @@ def cmd_quickstart(args) -> int:
 def cmd_landscape(args) -> int:
     from tcmrl.analysis.landscape import landscape
 
-    r = landscape(args.run, grid=args.grid, eps=args.eps, seed=args.seed)
+    r = landscape(args.run, grid=args.grid, eps=args.eps, seed=args.seed, data=args.data)
     print(f"{r['method']} on {r['family']}: loss at centre {r['loss_center']:.4g}; sharpness({r['eps']}) "
           f"{r['sharpness']:.4g}; ring-mean dL {r['ring_mean_dL']}; in-plane Hessian condition number "
           f"{r['hessian_condition_number']:.4g}; low-loss area {r['low_loss_area_fraction']:.3f}")
@@ -373,6 +373,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("run", help="run directory")
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
+    ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.set_defaults(func=cmd_evaluate)
 
     ro = sub.add_parser("rollout", help="act with a trained run in chosen tasks and print each episode's return")
@@ -431,6 +432,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     la.add_argument("--grid", type=int, default=21)
     la.add_argument("--eps", type=float, default=0.1)
     la.add_argument("--seed", type=int, default=0)
+    la.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     la.set_defaults(func=cmd_landscape)
 
     for register in _LATER_COMMANDS:

@@ -101,7 +101,7 @@ def offline_trajectory_contexts(agent, data, n_per_task: int, seed: int = 0) -> 
 
 
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
-                 n_offline_contexts: int = 10) -> dict:
+                 n_offline_contexts: int = 10, data: str | None = None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
 
     Writes ``eval/results.json`` (returns, adaptation curves, random-policy floor, timings) and
@@ -110,7 +110,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     import os
     import time
 
-    from tcmrl.agent import Agent, read_split
+    from tcmrl.agent import Agent, read_split, resolve_data
     from tcmrl.data import TaskData, load
     from tcmrl.envs import get_family
     from tcmrl.files import atomic_path, write_json
@@ -125,7 +125,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
     arrays: dict[str, np.ndarray] = {}
-    all_data = TaskData.from_dataset(load(cfg.data, family=cfg.family), "all")
+    all_data = TaskData.from_dataset(load(resolve_data(run_dir, cfg, data), family=cfg.family), "all")
     with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
         for split in splits:
             ids = fam.test_tasks if split == "test" else fam.train_tasks

@@ -29,7 +29,7 @@ import torch
 from tqdm.auto import tqdm
 
 from tcmrl import evaluation
-from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint
+from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint, write_run_info
 from tcmrl.config import TrainConfig, load_config
 from tcmrl.context import infer
 from tcmrl.data import TaskData, load
@@ -111,7 +111,10 @@ class Trainer:
     agent (``Agent.build`` if not given); the backbone's update is ``rl.BACKBONES[cfg.backbone]``
     (``rl.BRACSAC``), the method's losses its ``loss``."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None, agent: Agent | None = None):
+    def __init__(self, cfg: TrainConfig, run_dir: str, resume: bool = False, dataset=None, agent: Agent | None = None,
+                 read_only: bool = False):
+        """``read_only`` (with ``resume``): load the run's state to sample and compute from it, writing nothing
+        (``tcmrl landscape``)."""
         self.cfg, self.run_dir = cfg, run_dir
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
@@ -149,7 +152,10 @@ class Trainer:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.step = 0
         self.train_time = 0.0
-        ensure_dir(run_dir, "run directory")
+        if read_only and not resume:
+            raise ValueError("read_only needs resume")
+        if not read_only:
+            ensure_dir(run_dir, "run directory")
         cfg_path = os.path.join(run_dir, "config.json")
         if resume:
             if not os.path.exists(os.path.join(run_dir, CHECKPOINT)):
@@ -162,10 +168,14 @@ class Trainer:
             self.load_checkpoint()
         elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
             raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")
+        if read_only:
+            return
         with atomic_open(cfg_path) as fh:
             fh.write(cfg.to_json())
         split = {k: ds.split[k] for k in ("seed", "split", "test_tasks") if k in ds.split}
         write_json(os.path.join(run_dir, SPLIT), split)
+        if ds.path:
+            write_run_info(run_dir, ds.path, resumed=resume)
 
     # -- one gradient step ------------------------------------------------------------------------
     def sample(self):

@@ -38,11 +38,16 @@ def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list
 
 
 def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1, seed: int = 0,
-              out_dir: str | None = None) -> dict:
-    """At the run's own matmul precision (``matmul_precision`` of its config)."""
+              out_dir: str | None = None, data: str | None = None) -> dict:
+    """At the run's own matmul precision (``matmul_precision`` of its config); reads the run, writes only
+    ``out_dir`` (default ``RUN/landscape``)."""
+    import dataclasses
+
+    from tcmrl.agent import resolve_data
     from tcmrl.config import load_config
 
     cfg = load_config(os.path.join(run_dir, "config.json"))
+    cfg = dataclasses.replace(cfg, data=resolve_data(run_dir, cfg, data))
     with matmul_precision(cfg.matmul_precision):
         return _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir)
 
@@ -50,7 +55,7 @@ def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1
 def _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir) -> dict:
     from tcmrl.train import Trainer
 
-    tr = Trainer(cfg, run_dir, resume=True)
+    tr = Trainer(cfg, run_dir, resume=True, read_only=True)
     params = [*tr.encoder.parameters(), *tr.method.main_parameters()]
     theta = [p.detach().clone() for p in params]
     tr.rng = np.random.default_rng(seed)

@@ -184,6 +184,25 @@ def _read(f: h5py.File, key: str, path: str, verify: bool) -> np.ndarray:
     return arr
 
 
+def fingerprint(path: str) -> str:
+    """sha256 over the file's per-array checksums and its root attributes: identifies a dataset's content in
+    milliseconds, without reading its arrays (the arrays' own checksums are checked when they are loaded)."""
+    h = hashlib.sha256()
+    try:
+        with h5py.File(path, "r") as f:
+            for k in sorted(f.attrs):
+                if k not in ("created", "package_version"):
+                    h.update(f"{k}={f.attrs[k]}".encode())
+
+            def visit(name, obj):
+                if isinstance(obj, h5py.Dataset):
+                    h.update(f"{name}:{obj.attrs.get('sha256', '')}".encode())
+            f.visititems(visit)
+    except (OSError, ValueError, TypeError) as e:
+        raise DataError(f"{path}: cannot read the dataset ({type(e).__name__}: {e})") from None
+    return h.hexdigest()
+
+
 def read_split(path: str) -> dict:
     """The task split recorded in a dataset file (its ``split`` attribute), without reading any array."""
     try:
