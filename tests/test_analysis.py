@@ -44,11 +44,18 @@ def test_tsne_png(tmp_path):
         assert open(p, "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(p) > 5000
 
 
-def test_bootstrap_ci():
-    m, ci = mean_ci([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
-    assert m == 3.5 and 0.5 < ci < 2.0
-    assert mean_ci([2.0]) == (2.0, None)
-    assert mean_ci([2.0, 2.0]) == (2.0, 0.0)
+def test_t_interval():
+    from scipy.stats import t
+
+    from tcmrl.analysis.report import fmt
+
+    v = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    m, ci, n = mean_ci(v)
+    assert m == 3.5 and n == 6 and ci == pytest.approx(t.ppf(0.975, 5) * np.std(v, ddof=1) / np.sqrt(6))
+    assert mean_ci([2.0]) == (2.0, None, 1)
+    assert mean_ci([2.0, 2.0]) == (2.0, 0.0, 2)
+    assert fmt(*mean_ci([1.0, 3.0])).endswith("(2 seeds)") and fmt(*mean_ci([2.0])) == "2.00 (1 seed)"
+    assert "seeds" not in fmt(*mean_ci([1.0, 2.0, 3.0]))
 
 
 def test_variant_naming():

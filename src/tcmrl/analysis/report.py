@@ -5,8 +5,8 @@ also writes its CSV or figure; a method adds its own tables by declaring ``varia
 and ``swept_fields`` (``methods/base.py``).
 
 Runs are grouped by (family, method, variant[, K]). Each cell is the mean over seeds ± the half-width
-of a 95% bootstrap confidence interval of the mean (``scipy.stats.bootstrap``, percentile method,
-10,000 resamples; with one seed there is no interval and the cell says so). Writes ``report.md``,
+of the 95% Student-t confidence interval of the mean (with one seed there is no interval and the cell
+says so; with two it is marked). Writes ``report.md``,
 one CSV per table, adaptation-curve plots (Figure 9), a t-SNE picture per (family, method), and
 Table 7 / Figure 11 from the runs that hold ``tcmrl landscape`` results.
 """
@@ -35,19 +35,20 @@ def paper_name(method: str) -> str:
     return get_method(method).paper_name or method
 
 
-def mean_ci(values, seed: int = 0) -> tuple[float, float | None]:
-    """Mean and the half-width of its 95% bootstrap CI (None for fewer than two values)."""
-    v = np.asarray(values, dtype=np.float64)
-    if len(v) < 2:
-        return float(v.mean()), None
-    if np.allclose(v, v[0]):
-        return float(v[0]), 0.0
-    from scipy.stats import bootstrap
+def mean_ci(values) -> tuple[float, float | None, int]:
+    """Mean, the half-width of its 95% Student-t interval (None for fewer than two values), and n.
 
-    r = bootstrap((v,), np.mean, confidence_level=0.95, n_resamples=10_000, method="percentile",
-                  random_state=np.random.default_rng(seed))
-    lo, hi = r.confidence_interval
-    return float(v.mean()), float((hi - lo) / 2)
+    Not the percentile bootstrap used until session 4, which undercovers at the seed counts used here
+    (measured: ``python benchmarks/interval_coverage.py``, docs/results.md).
+    """
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    if n < 2:
+        return float(v.mean()), None, n
+    from scipy.stats import t
+
+    half = float(t.ppf(0.975, n - 1) * v.std(ddof=1) / np.sqrt(n))
+    return float(v.mean()), half, n
 
 
 def pf(paper_cell: tuple[float, float] | None) -> str:
@@ -55,8 +56,12 @@ def pf(paper_cell: tuple[float, float] | None) -> str:
     return f"{paper_cell[0]:.2f} ± {paper_cell[1]:.2f}" if paper_cell else "n/a"
 
 
-def fmt(mean: float, ci: float | None) -> str:
-    return f"{mean:.2f} ± {ci:.2f}" if ci is not None else f"{mean:.2f} (1 seed)"
+def fmt(mean: float, ci: float | None, n: int | None = None) -> str:
+    """A cell: mean ± t-interval half-width; fewer than 3 seeds are marked (a 2-seed interval is very wide
+    and says little)."""
+    if ci is None:
+        return f"{mean:.2f} (1 seed)"
+    return f"{mean:.2f} ± {ci:.2f}" + (f" ({n} seeds)" if n is not None and n < 3 else "")
 
 
 def swept_values(cfg) -> dict:
@@ -195,7 +200,7 @@ def _plot_curves(groups: dict, out_dir: str) -> list[str]:
             ax.grid(alpha=0.3)
         axes[0].set_ylabel("return")
         axes[1].legend()
-        fig.suptitle(f"{family}: adaptation (mean, 95% bootstrap CI over seeds)")
+        fig.suptitle(f"{family}: adaptation (mean; band: 95% t-interval over seeds where there are 2 or more)")
         fig.tight_layout()
         path = os.path.join(out_dir, f"adaptation-{family}.png")
         fig.savefig(path, dpi=110)
@@ -415,9 +420,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         if r["variant"] == "full" and r["default_swept"]:
             main[(r["cfg"]["family"], r["cfg"]["method"])].append(r)
     ctx = ReportContext(runs, main, out_dir, tsne)
-    md = ["# tcmrl report", "", f"{len(runs)} runs. Cells: mean ± half-width of the 95% bootstrap CI of the mean "
-          "over seeds (scipy.stats.bootstrap, percentile, 10k resamples). Paper values from its Table 2 "
-          "(6 seeds).", ""]
+    md = ["# tcmrl report", "", f"{len(runs)} runs. Cells: mean ± half-width of the 95% Student-t interval of "
+          "the mean over seeds (one seed: no interval; two: marked). Paper values from its Table 2 (6 seeds).", ""]
     for section in SECTIONS:
         md += section(ctx)
     prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
