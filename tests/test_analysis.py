@@ -107,6 +107,36 @@ def test_sweep_local_and_report(tiny_sweep):
     assert os.path.getmtime(os.path.join(runs[0], "eval", "results.json")) == mtime
 
 
+def test_sweep_axes_a_failing_trial_and_a_conflicting_directory(tiny_sweep, capsys):
+    from tcmrl.cli import main
+
+    out, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    base = {"out": str(out / "runs-axes"), "families": ["point-robot"], "seeds": [0], "steps": 6,
+            "data": {"point-robot": data}, "overrides": {"meta_batch": 4, "rl_batch": 32, "hidden": 16,
+                                                          "n_hidden": 1, "latent": 4, "eval_every": 0}}
+    # K is an axis of TCMRL only; K = 64 cannot fit one 20-step trajectory (ctx_concat = 1): that trial
+    # fails with its error logged, FOCAL's trial (no K) runs, and the exit status says a trial failed
+    grid = dict(base, methods=["tcmrl", "focal"], axes={"K": [8, 64]},
+                overrides={**base["overrides"], "ctx_concat": 1})
+    path = out / "axes.json"
+    path.write_text(json.dumps(grid))
+    assert main(["sweep", str(path), "--workers", "1"]) == 1
+    cap = capsys.readouterr()
+    trial = out / "runs-axes" / "point-robot"
+    assert f"FAILED {trial / 'tcmrl-full-K64' / 'seed0'}" in cap.err and "exceeds" in cap.err
+    assert (trial / "tcmrl-full-K64" / "seed0" / "error.log").exists()
+    for ok in ("tcmrl-full-K8", "focal-full"):
+        assert (trial / ok / "seed0" / "eval" / "results.json").exists()
+    assert json.load(open(trial / "tcmrl-full-K8" / "seed0" / "config.json"))["method_config"]["K"] == 8
+    assert "[3/3 trials, 1 failed]" in cap.out
+    # a finished trial directory is not reused for a grid that sets one of its fields otherwise
+    path.write_text(json.dumps(dict(base, out=str(out / "runs"), methods=["focal"],
+                                    overrides={**base["overrides"], "lr": 1e-3})))
+    assert main(["sweep", str(path), "--workers", "1"]) == 1
+    assert "holds a run with lr=0.0003, the grid asks lr=0.001" in capsys.readouterr().err
+
+
 def test_landscape(tiny_sweep):
     from tcmrl.analysis.landscape import landscape
 

@@ -274,9 +274,11 @@ def cmd_sweep(args) -> int:
     from tcmrl.sweep import load_grid, sweep
 
     grid = load_grid(args.grid)
-    runs = sweep(grid, backend=args.backend, workers=args.workers)
-    print(f"{len(runs)} trials done; report in {grid['out']}/report/report.md")
-    return 0
+    runs = sweep(grid, backend=args.backend, workers=args.workers, say=print)
+    print(f"{len(runs)} trials done; report in {grid['out']}/report/report.md" if runs else "no trial finished")
+    for f in runs.failures:
+        print(f"FAILED {f['run']}: {f['error']} (traceback: {f['log']})", file=sys.stderr)
+    return 1 if runs.failures else 0
 
 
 def cmd_quickstart(args) -> int:

@@ -5,12 +5,18 @@ Grid file (JSON)::
     {"out": "runs/grid", "families": ["point-robot"], "methods": ["tcmrl", "focal"],
      "variants": ["full"], "seeds": [0, 1, 2], "steps": 10000,
      "data": {"point-robot": "datasets/point-robot-paper.h5"},   # or collect on demand:
-     "collect_profile": "quick", "overrides": {"meta_batch": 16}}
+     "collect_profile": "quick", "overrides": {"meta_batch": 16},
+     "axes": {"K": [8, 16, 32]}}                                   # any config field as a grid axis
 
-Each trial is ``OUT/<family>/<method>-<variant>/seed<k>``: finished trials (evaluated) are
-skipped, interrupted ones resume from their checkpoint. Backends: ``local`` (a process pool sized
-to the cores, one torch thread per worker) and ``ray`` (Ray tasks, one CPU per trial; the same
-directory layout, so ``report`` reads both).
+Each trial is ``OUT/<family>/<method>-<variant>[-<field><value>...]/seed<k>`` (one ``-field value`` per
+axis): finished trials (evaluated at the requested steps) are skipped, interrupted ones resume from their
+checkpoint with the config they started with. A trial directory whose saved config disagrees with a
+field the grid sets (an override or an axis) is not reused: that trial fails, naming the field. One
+failing trial does not stop the others: each failure is written to ``<trial>/error.log`` and listed
+at the end (``tcmrl sweep`` then exits with status 1). Backends: ``local`` (a process pool sized to
+the cores, one torch thread per worker) and ``ray`` (Ray tasks, one CPU per trial; the same
+directory layout, so ``report`` reads both; a cluster needs a file system shared by every node for
+OUT and the data).
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ from concurrent.futures import ProcessPoolExecutor
 from tcmrl.errors import ConfigError
 
 GRID_KEYS = {"out", "families", "methods", "variants", "seeds", "steps", "data", "collect_profile", "overrides",
-             "workers"}
+             "workers", "axes"}
+RESERVED = ("family", "method", "variant", "seed", "data", "steps", "preset")  # set by the grid's own fields
 
 
 def load_grid(path: str) -> dict:
@@ -38,8 +45,16 @@ def load_grid(path: str) -> dict:
 
     if not isinstance(grid["overrides"], dict):
         raise ConfigError(f"{path}: grid field 'overrides' must be an object")
-    reject_reserved(grid["overrides"], ("family", "method", "variant", "seed", "data", "steps", "preset"),
-                    f"{path}: grid field 'overrides'")
+    reject_reserved(grid["overrides"], RESERVED, f"{path}: grid field 'overrides'")
+    grid.setdefault("axes", {})
+    if not isinstance(grid["axes"], dict) or not all(isinstance(v, list) and v for v in grid["axes"].values()):
+        raise ConfigError(f"{path}: grid field 'axes' must map config fields to non-empty lists of values")
+    reject_reserved(grid["axes"], RESERVED, f"{path}: grid field 'axes'")
+    for k in ("families", "methods", "variants", "seeds"):
+        if not isinstance(grid[k], list) or not grid[k]:
+            raise ConfigError(f"{path}: grid field '{k}' must be a non-empty list")
+    if not isinstance(grid["out"], str) or not grid["out"]:
+        raise ConfigError(f"{path}: grid field 'out' must be a directory path")
     grid.setdefault("data", {})
     from tcmrl.methods import get_method
 
@@ -49,18 +64,26 @@ def load_grid(path: str) -> dict:
 
 
 def trials(grid: dict) -> list[dict]:
+    from tcmrl.config import TrainConfig
     from tcmrl.methods import get_method
 
     out = []
-    for family, method, variant, seed in itertools.product(grid["families"], grid["methods"], grid["variants"],
-                                                           grid["seeds"]):
-        if variant not in get_method(method).variants:
+    axes = grid.get("axes", {})
+    for family, method, variant in itertools.product(grid["families"], grid["methods"], grid["variants"]):
+        cls = get_method(method)
+        if variant not in cls.variants:
             continue  # a variant is one method's (TCMRL's ablations)
-        run = os.path.join(grid["out"], family, f"{method}-{variant}", f"seed{seed}")
-        out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
-                    "steps": grid.get("steps"), "data": grid["data"].get(family),
-                    "collect_profile": grid.get("collect_profile", "quick"), "overrides": grid["overrides"],
-                    "data_dir": os.path.join(grid["out"], "datasets")})
+        known = cls.field_names() | set(TrainConfig.__dataclass_fields__)
+        names = sorted(k for k in axes if k in known)  # an axis of another method's field (K) does not apply
+        for point, seed in itertools.product(itertools.product(*(axes[k] for k in names)), grid["seeds"]):
+            axis_values = dict(zip(names, point))
+            name = f"{method}-{variant}" + "".join(f"-{k}{v}" for k, v in axis_values.items())
+            run = os.path.join(grid["out"], family, name, f"seed{seed}")
+            out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
+                        "steps": grid.get("steps"), "data": grid["data"].get(family),
+                        "collect_profile": grid.get("collect_profile", "quick"),
+                        "overrides": {**grid["overrides"], **axis_values},
+                        "data_dir": os.path.join(grid["out"], "datasets")})
     return out
 
 
@@ -78,8 +101,48 @@ def run_trial(t: dict, threads: int = 1) -> str:
     if t["steps"]:
         over["steps"] = t["steps"]
     cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
+    _check_saved_config(t["run"], cfg, t["overrides"])
     train_and_evaluate(cfg, t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
+
+
+def _check_saved_config(run: str, cfg, requested: dict) -> None:
+    """A trial directory is reused only if its saved config agrees with every field the grid sets."""
+    from tcmrl.config import load_config
+
+    path = os.path.join(run, "config.json")
+    if not os.path.exists(path):
+        return
+    saved = load_config(path)
+    for k in requested:
+        mine = getattr(cfg.method_config, k) if hasattr(cfg.method_config, k) else getattr(cfg, k)
+        theirs = getattr(saved.method_config, k, None) if hasattr(cfg.method_config, k) else getattr(saved, k)
+        if mine != theirs:
+            raise ConfigError(f"{run}: holds a run with {k}={theirs!r}, the grid asks {k}={mine!r} "
+                              "(use another 'out' or make the field an axis)")
+
+
+def safe_trial(t: dict, threads: int = 1) -> dict:
+    """``run_trial`` that reports a failure instead of raising it (written to ``<run>/error.log``)."""
+    import traceback
+
+    try:
+        return {"run": run_trial(t, threads), "ok": True}
+    except Exception as e:  # noqa: BLE001  (one trial's failure, whatever it is, must not stop the grid)
+        log = os.path.join(t["run"], "error.log")
+        try:
+            os.makedirs(t["run"], exist_ok=True)
+            with open(log, "w") as fh:
+                fh.write(traceback.format_exc())
+        except OSError:
+            log = None
+        return {"run": t["run"], "ok": False, "error": f"{type(e).__name__}: {e}", "log": log}
+
+
+class SweepResult(list):
+    """The run directories of the trials that finished; ``failures``: the others (run, error, log)."""
+
+    failures: list[dict]
 
 
 def _collect_first(grid: dict) -> None:
@@ -92,25 +155,48 @@ def _collect_first(grid: dict) -> None:
                                         out_dir=os.path.join(grid["out"], "datasets"), progress=False)
 
 
-def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str | None = None) -> list[str]:
+def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str | None = None,
+          say=None) -> SweepResult:
+    """Run every trial (``safe_trial``), say each as it ends, report the finished ones."""
     _collect_first(grid)
     ts = trials(grid)
+    results: list[dict] = []
+
+    def done(r: dict) -> None:
+        results.append(r)
+        if say:
+            n_fail = sum(not x["ok"] for x in results)
+            state = "done" if r["ok"] else f"FAILED ({r['error']})"
+            say(f"[{len(results)}/{len(ts)} trials, {n_fail} failed] {r['run']}: {state}")
+
     if backend == "local":
         n = workers or grid.get("workers") or os.cpu_count() or 1
         if n == 1:
-            runs = [run_trial(t) for t in ts]
+            for t in ts:
+                done(safe_trial(t))
         else:
+            from concurrent.futures import as_completed
+
             with ProcessPoolExecutor(max_workers=n) as ex:
-                runs = list(ex.map(run_trial, ts))
+                for f in as_completed([ex.submit(safe_trial, t) for t in ts]):
+                    done(f.result())
     elif backend == "ray":
         from tcmrl.parallel import init_ray
 
         ray = init_ray(workers)
-        remote = ray.remote(num_cpus=1)(run_trial)
-        runs = ray.get([remote.remote(t) for t in ts])
+        remote = ray.remote(num_cpus=1)(safe_trial)
+        pending = [remote.remote(t) for t in ts]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            done(ray.get(ready[0]))
     else:
         raise ConfigError(f"unknown backend '{backend}' (local | ray)")
-    from tcmrl.analysis.report import report
+    order = {t["run"]: i for i, t in enumerate(ts)}
+    results.sort(key=lambda r: order[r["run"]])
+    out = SweepResult(r["run"] for r in results if r["ok"])
+    out.failures = [r for r in results if not r["ok"]]
+    if out:
+        from tcmrl.analysis.report import report
 
-    report(runs, report_dir or os.path.join(grid["out"], "report"))
-    return runs
+        report(list(out), report_dir or os.path.join(grid["out"], "report"))
+    return out
