@@ -254,3 +254,26 @@ def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():
     for (family, split), v in t2.items():
         k = 16 if family == "ant-goal" else tcmrl_k[family]["K"]
         assert t4[(family, split, k)] == v, (family, split)
+
+
+def test_plot_training_curves(tiny_sweep, tmp_path, capsys):
+    from tcmrl.cli import main
+    from tcmrl.config import make_train_config
+    from tcmrl.train import Trainer
+
+    _, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    for seed in (0, 1):
+        cfg = make_train_config("point-robot", "focal", preset="tiny", data=data, steps=4, eval_every=2, seed=seed)
+        Trainer(cfg, str(tmp_path / f"s{seed}")).fit(progress=False)
+    out = tmp_path / "curves.png"
+    assert main(["plot", str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(out)]) == 0
+    assert out.stat().st_size > 1000 and "FOCAL" not in capsys.readouterr().err
+    from tcmrl.analysis.curves import plot_curves
+
+    (steps, mean, half, n), = plot_curves([str(tmp_path / "s0"), str(tmp_path / "s1")], str(out)).values()
+    r0 = [json.loads(x) for x in open(tmp_path / "s0" / "metrics.jsonl") if "eval/return_ood" in x]
+    r1 = [json.loads(x) for x in open(tmp_path / "s1" / "metrics.jsonl") if "eval/return_ood" in x]
+    assert steps == [2, 4] and n == 2
+    assert mean[0] == pytest.approx((r0[0]["eval/return_ood"] + r1[0]["eval/return_ood"]) / 2)
+    assert main(["plot", runs[0], "--out", str(out)]) == 2  # eval_every = 0: nothing to plot, one line

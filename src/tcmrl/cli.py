@@ -270,6 +270,16 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_plot(args) -> int:
+    from tcmrl.analysis.curves import plot_curves
+
+    summary = plot_curves(args.runs, args.out, metric=args.metric)
+    for (family, method, variant), (steps, mean, _, n) in sorted(summary.items()):
+        print(f"{family} {method} ({variant}), {n} seed(s): {args.metric} {mean[-1]:.2f} at step {steps[-1]}")
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     from tcmrl.sweep import load_grid, sweep
 
@@ -417,6 +427,12 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True)
     rp.add_argument("--no-tsne", action="store_true")
     rp.set_defaults(func=cmd_report)
+
+    pl = sub.add_parser("plot", help="training curves of runs (mean and band over seeds, one panel per family)")
+    pl.add_argument("runs", nargs="+", help="run directories")
+    pl.add_argument("--out", required=True, help="figure file (.png, .pdf, .svg)")
+    pl.add_argument("--metric", default="eval/return_ood", help="a logged metric (default eval/return_ood)")
+    pl.set_defaults(func=cmd_plot)
 
     sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")
     sw.add_argument("grid", help="grid file (JSON), see tcmrl.sweep")
