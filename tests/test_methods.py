@@ -377,3 +377,24 @@ def test_a_moved_run_finds_its_data_refuses_another_and_evaluate_only_reads(data
     os.remove(moved / "datasets" / "d.h5")
     assert main(["evaluate", run]) == 2
     assert "cannot find its dataset" in capsys.readouterr().err
+
+
+def test_one_writer_per_run_and_one_line_for_a_refused_pickle(data_file, tmp_path):
+    import pickle
+
+    from tcmrl.errors import ConfigError
+
+    run = str(tmp_path / "r")
+    first = Trainer(_cfg(data_file, "focal", steps=2), run)
+    with pytest.raises(ConfigError, match="another process is writing this run directory"):
+        Trainer(_cfg(data_file, "focal", steps=2), str(tmp_path / "r"), resume=False)
+    first.fit(progress=False)  # the lock goes with the end of fit
+    with pytest.raises(ConfigError, match="holds a run already"):
+        Trainer(_cfg(data_file, "focal", steps=2), run)
+    # a checkpoint holding an arbitrary object is refused in one line that never suggests weights_only=False
+    torch.save({"step": pickle.PickleError("not a tensor")}, os.path.join(run, "checkpoint.pt"))
+    with pytest.raises(ConfigError) as e:
+        Agent.load(run)
+    assert "\n" not in str(e.value) and "weights_only=False" not in str(e.value)
+    with pytest.raises(ConfigError, match="multiple of 'log_every'"):
+        _cfg(data_file, "focal", checkpoint_every=15)

@@ -83,13 +83,12 @@ class Agent:
 
 
 def read_checkpoint(run_dir: str) -> dict:
+    from tcmrl.files import load_weights
+
     path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.exists(path):
         raise ConfigError(f"{run_dir}: no {CHECKPOINT} (not trained yet?)")
-    try:
-        return torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ConfigError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e})") from None
+    return load_weights(path)
 
 
 def write_run_info(run_dir: str, data_path: str, resumed: bool) -> None:

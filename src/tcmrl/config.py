@@ -252,6 +252,7 @@ def make_train_config(family: str, method: str = DEFAULT_METHOD, preset: str = "
     cfg = TrainConfig(family=family, method=method, variant=variant, preset=preset, **train,
                       method_config=cls.Config(**meth))
     check(cfg)
+    check_new(cfg)
     return cfg
 
 
@@ -262,7 +263,18 @@ def with_overrides(cfg: TrainConfig, overrides: dict, where: str, text: bool = F
     train, meth = split_fields(get_method(cfg.method), overrides, where, text=text)
     out = dataclasses.replace(cfg, **train, method_config=dataclasses.replace(cfg.method_config, **meth))
     check(out)
+    check_new(out)
     return out
+
+
+def check_new(cfg: TrainConfig) -> None:
+    """Rules for configs made now (saved configs of older runs are read even where they break them)."""
+    if cfg.log_every < 1 or cfg.checkpoint_every < 1:
+        raise ConfigError("config fields 'log_every' and 'checkpoint_every' must be >= 1")
+    if cfg.checkpoint_every % cfg.log_every:
+        raise ConfigError(f"config field 'checkpoint_every' = {cfg.checkpoint_every} must be a multiple of "
+                          f"'log_every' = {cfg.log_every} (a resumed run then logs exactly what an uninterrupted "
+                          "one does)")
 
 
 def check(cfg: TrainConfig) -> None:

@@ -45,3 +45,55 @@ def atomic_open(path: str, mode: str = "w", **kw):
 def write_json(path: str, obj, **kw) -> None:
     with atomic_open(path) as fh:
         json.dump(obj, fh, **{"indent": 1, **kw})
+
+
+def load_weights(path: str, what: str = "checkpoint"):
+    """``torch.load(path, weights_only=True)``, or a one-line ConfigError: torch's own message for a
+    refused pickle spans several lines and suggests the unsafe retry, which a user must not be told."""
+    import torch
+
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        if "weights_only" in str(e) or "Unpickl" in type(e).__name__ or "pickle" in str(e).lower():
+            first = "it holds objects other than tensors and plain types, which are never unpickled"
+        raise ConfigError(f"{path}: cannot load the {what} ({type(e).__name__}: {first})") from None
+
+
+class RunLock:
+    """An exclusive lock on a directory (``.lock``, fcntl.flock): a second process writing the same run or
+    chunk is refused at once instead of racing it; the OS releases the lock when the holder dies."""
+
+    def __init__(self, directory: str, what: str = "run directory"):
+        self.path, self.what, self.fh = os.path.join(directory, ".lock"), what, None
+
+    def __enter__(self):
+        import fcntl
+
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.close()
+            self.fh = None
+            raise ConfigError(f"{os.path.dirname(self.path)}: another process is writing this {self.what} "
+                              "(stop it first, or use another --out)") from None
+        return self
+
+    def __exit__(self, *exc):
+        if self.fh is not None:
+            self.fh.close()
+            self.fh = None
+
+
+def die_with_parent() -> None:
+    """In a worker process (a pool initializer): get SIGTERM when the parent dies, even by ``kill -9``, so
+    no orphan goes on writing a run that a restarted sweep also writes (Linux; elsewhere a no-op)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass

@@ -15,6 +15,8 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+from tcmrl.files import die_with_parent
+
 
 def _train_eval(args):
     method, data, run, seed = args
@@ -43,7 +45,7 @@ def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
     say(f"[2/4] training {names} side by side (4,000 gradient steps each, 'quick' preset) ... "
         f"[{time.time() - t0:.0f} s]")
     runs = {m: os.path.join(out, "runs", m) for m in methods}
-    with ProcessPoolExecutor(max_workers=min(2, len(runs))) as ex:
+    with ProcessPoolExecutor(max_workers=min(2, len(runs)), initializer=die_with_parent) as ex:
         results = dict(zip(runs, ex.map(_train_eval, [(m, data, r, seed) for m, r in runs.items()])))
     say(f"[3/4] meta-tested on 20 unseen test tasks and 80 training tasks [{time.time() - t0:.0f} s]")
     for m, r in results.items():

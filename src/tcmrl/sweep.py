@@ -26,6 +26,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 
 from tcmrl.errors import ConfigError
+from tcmrl.files import die_with_parent
 
 GRID_KEYS = {"out", "families", "methods", "variants", "seeds", "steps", "data", "collect_profile", "overrides",
              "workers", "axes"}
@@ -177,7 +178,7 @@ def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str 
         else:
             from concurrent.futures import as_completed
 
-            with ProcessPoolExecutor(max_workers=n) as ex:
+            with ProcessPoolExecutor(max_workers=n, initializer=die_with_parent) as ex:
                 for f in as_completed([ex.submit(safe_trial, t) for t in ts]):
                     done(f.result())
     elif backend == "ray":

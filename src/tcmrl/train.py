@@ -35,7 +35,7 @@ from tcmrl.context import infer
 from tcmrl.data import TaskData, load
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
-from tcmrl.files import atomic_open, atomic_path, ensure_dir, write_json
+from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir, write_json
 from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
 from tcmrl.nets import bf16_matmul_supported, matmul_precision
@@ -154,28 +154,34 @@ class Trainer:
         self.train_time = 0.0
         if read_only and not resume:
             raise ValueError("read_only needs resume")
+        self._lock = None
         if not read_only:
             ensure_dir(run_dir, "run directory")
-        cfg_path = os.path.join(run_dir, "config.json")
-        if resume:
-            if not os.path.exists(os.path.join(run_dir, CHECKPOINT)):
-                raise ConfigError(f"{run_dir}: nothing to resume (no {CHECKPOINT})")
-            saved = load_config(cfg_path)
-            if saved != cfg:
-                diff = sorted(k for k in vars(cfg) if getattr(cfg, k) != getattr(saved, k) and k != "steps")
-                if diff:
-                    raise ConfigError(f"{cfg_path}: --resume with a different config (fields {diff})")
-            self.load_checkpoint()
-        elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
-            raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")
-        if read_only:
-            return
-        with atomic_open(cfg_path) as fh:
-            fh.write(cfg.to_json())
-        split = {k: ds.split[k] for k in ("seed", "split", "test_tasks") if k in ds.split}
-        write_json(os.path.join(run_dir, SPLIT), split)
-        if ds.path:
-            write_run_info(run_dir, ds.path, resumed=resume)
+            self._lock = RunLock(run_dir).__enter__()  # held until fit() ends: one writer per run
+        try:  # a refusal below must not keep the lock
+            cfg_path = os.path.join(run_dir, "config.json")
+            if resume:
+                if not os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+                    raise ConfigError(f"{run_dir}: nothing to resume (no {CHECKPOINT})")
+                saved = load_config(cfg_path)
+                if saved != cfg:
+                    diff = sorted(k for k in vars(cfg) if getattr(cfg, k) != getattr(saved, k) and k != "steps")
+                    if diff:
+                        raise ConfigError(f"{cfg_path}: --resume with a different config (fields {diff})")
+                self.load_checkpoint()
+            elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
+                raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")
+            if read_only:
+                return
+            with atomic_open(cfg_path) as fh:
+                fh.write(cfg.to_json())
+            split = {k: ds.split[k] for k in ("seed", "split", "test_tasks") if k in ds.split}
+            write_json(os.path.join(run_dir, SPLIT), split)
+            if ds.path:
+                write_run_info(run_dir, ds.path, resumed=resume)
+        except BaseException:
+            self.release()
+            raise
 
     # -- one gradient step ------------------------------------------------------------------------
     def sample(self):
@@ -217,6 +223,12 @@ class Trainer:
         self.backbone.after_step(rl_logs)
         logs.update(rl_logs, loss_context=method_loss.item())
         return logs
+
+    def release(self) -> None:
+        """Give up the run directory's lock (``fit`` does at its end)."""
+        if self._lock is not None:
+            self._lock.__exit__(None, None, None)
+            self._lock = None
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state(self) -> dict:
@@ -287,6 +299,7 @@ class Trainer:
         finally:
             bar.close()
             log.close()
+            self.release()
         summary = {"step": self.step, "train_time_s": self.train_time,
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
                    "peak_rss_gib_this_process": peak_rss_gib(),

@@ -249,8 +249,10 @@ class Collector:
             torch.save(st, tmp)
 
     def load_state(self) -> None:
+        from tcmrl.files import load_weights
+
+        st = load_weights(self.chunk.state_path, "collection state")
         try:
-            st = torch.load(self.chunk.state_path, weights_only=True)
             self.agent.load_state_dict(st["agent"])
             self.agent.load_optim_state(st["optim"])
             self.buffer.load_state(st["buffer"])
