@@ -4,7 +4,8 @@
 # Lane C: the same point-robot / cheetah runs with matmul_precision=bf16 (parity with the float32 runs).
 # Lanes D, E, F (session 4, the SPEC §7 defaults, bf16): point-robot seeds 0-2 (TCMRL, FOCAL, TCMRL no-cycl);
 # Half-Cheetah-Vel TCMRL and FOCAL, seed 0, to the paper's 40k steps (resumable: rerun to continue).
-# Lane G (session 5, issue 11): CSRO, UNICORN and ER-TRL on Point-Robot, seeds 0-2, 10k steps, bf16.
+# Lanes G, I, J (session 5, issue 11): CSRO, UNICORN and ER-TRL on Point-Robot, seeds 0-2, 10k steps, bf16
+# (G: all in one lane; I and J: the same split over two cores). A run directory has one writer (a lock).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -17,10 +18,13 @@ case "$lane" in
   D) grids="point-robot-v2-s0 point-robot-v2-s1 point-robot-v2-s2" ;;
   E) grids="cheetah-vel-v2-tcmrl" ;;
   F) grids="cheetah-vel-v2-focal" ;;
-  G) grids="point-robot-baselines-s0 point-robot-baselines-s1 point-robot-baselines-s2" ;;
-  H) grids="point-robot-v2-s0 point-robot-baselines-s0 point-robot-v2-s1 point-robot-baselines-s1 point-robot-v2-s2
-            point-robot-baselines-s2" ;;  # D and G interleaved by seed (session 5's order)
-  *) echo "lane must be A, B, C, D, E, F, G or H" >&2; exit 2 ;;
+  G) grids="point-robot-csro-s0 point-robot-unicorn-s0 point-robot-ertrl-s0 point-robot-csro-s1
+            point-robot-unicorn-s1 point-robot-ertrl-s1 point-robot-csro-s2 point-robot-unicorn-s2 point-robot-ertrl-s2" ;;
+  H) grids="point-robot-v2-s0" ;;  # session 5: finishes seed 0 of lane D with this session's code
+  I) grids="point-robot-csro-s0 point-robot-csro-s1 point-robot-csro-s2" ;;
+  J) grids="point-robot-unicorn-s0 point-robot-ertrl-s0 point-robot-unicorn-s1 point-robot-ertrl-s1
+            point-robot-unicorn-s2 point-robot-ertrl-s2" ;;
+  *) echo "lane must be one of A-J" >&2; exit 2 ;;
 esac
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"
