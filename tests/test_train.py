@@ -246,3 +246,26 @@ def test_k_is_refused_before_allocating_and_ignored_by_methods_without_it(data_f
     assert Trainer(_cfg(data_file, "focal"), str(tmp_path / "f")).concat == 1
     # TCMRL without L_Cycl needs no long sequences either
     assert Trainer(_cfg(data_file, K=1_000, w_cycl=0.0), str(tmp_path / "n")).concat == 1
+
+
+def test_csv_log_is_wide_and_reads_the_long_files_of_older_runs(tmp_path):
+    import csv
+
+    from tcmrl.loggers import CsvLogger, tb_tag
+
+    path = str(tmp_path / "m.csv")
+    lg = CsvLogger(path)
+    lg.log(10, {"loss_q": 1.0, "alpha": 5.0})
+    lg.log(20, {"loss_q": 0.5, "alpha": 6.0, "eval/return_ood": -3.0})  # a column that appears later
+    rows = list(csv.reader(open(path)))
+    assert rows == [["step", "loss_q", "alpha", "eval/return_ood"], ["10", "1.0", "5.0", ""],
+                    ["20", "0.5", "6.0", "-3.0"]]
+    CsvLogger(path, purge_after=10).log(30, {"loss_q": 0.1})  # a resume from step 10 drops step 20
+    assert [r[0] for r in csv.reader(open(path))] == ["step", "10", "30"]
+    long = tmp_path / "old.csv"
+    long.write_text("step,key,value\n100,loss_q,2.0\n100,alpha,50.0\n200,loss_q,1.5\n")
+    CsvLogger(str(long)).log(300, {"loss_q": 1.0})
+    assert list(csv.reader(open(long))) == [["step", "loss_q", "alpha"], ["100", "2.0", "50.0"], ["200", "1.5", ""],
+                                            ["300", "1.0", ""]]
+    assert (tb_tag("loss_q"), tb_tag("L_Cm"), tb_tag("alpha"), tb_tag("eval/return_ood")) == (
+        "losses/loss_q", "losses/L_Cm", "charts/alpha", "eval/return_ood")

@@ -33,28 +33,45 @@ class JsonlLogger:
 
 
 class CsvLogger:
-    """Long format (step, key, value): robust to metrics that appear later (e.g. evaluations)."""
+    """Wide format: one row per logged step, one column per metric (columns that appear later, such as
+    evaluations, are added and earlier rows left empty there). The file is rewritten atomically at each
+    log (a few thousand rows at most); a long-format file (step, key, value) of older runs is converted."""
 
     def __init__(self, path: str, purge_after: int | None = None):
-        if purge_after is not None and os.path.exists(path):
-            with open(path) as fh:
-                rows = [r for r in csv.reader(fh)]
-            keep = [rows[0]] + [r for r in rows[1:] if int(r[0]) <= purge_after] if rows else []
-            with atomic_open(path, newline="") as fh:
-                csv.writer(fh).writerows(keep)
-        new = not os.path.exists(path)
-        self.fh = open(path, "a", newline="")
-        self.w = csv.writer(self.fh)
-        if new:
-            self.w.writerow(["step", "key", "value"])
+        self.path = path
+        self.rows: dict[int, dict] = {}
+        if os.path.exists(path):
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            if rows and rows[0] == ["step", "key", "value"]:  # sessions 1-4
+                for step, k, v in rows[1:]:
+                    self.rows.setdefault(int(step), {})[k] = v
+            elif rows:
+                for r in rows[1:]:
+                    self.rows[int(r[0])] = {k: v for k, v in zip(rows[0][1:], r[1:]) if v != ""}
+        if purge_after is not None:
+            self.rows = {s: r for s, r in self.rows.items() if s <= purge_after}
 
     def log(self, step: int, metrics: dict) -> None:
-        for k, v in metrics.items():
-            self.w.writerow([step, k, v])
-        self.fh.flush()
+        self.rows.setdefault(step, {}).update(metrics)
+        keys = list(dict.fromkeys(k for r in self.rows.values() for k in r))
+        with atomic_open(self.path, newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["step", *keys])
+            for s in sorted(self.rows):
+                w.writerow([s, *(self.rows[s].get(k, "") for k in keys)])
 
     def close(self) -> None:
-        self.fh.close()
+        pass
+
+
+def tb_tag(key: str) -> str:
+    """TensorBoard groups: losses/ (the objectives), eval/ (meta-tests), charts/ (everything else)."""
+    if "/" in key:
+        return key
+    if key.startswith(("loss", "L_", "NLL")):
+        return f"losses/{key}"
+    return f"charts/{key}"
 
 
 class TensorBoardLogger:
@@ -65,7 +82,11 @@ class TensorBoardLogger:
 
     def log(self, step: int, metrics: dict) -> None:
         for k, v in metrics.items():
-            self.w.add_scalar(k, v, step)
+            self.w.add_scalar(tb_tag(k), v, step)
+        self.w.flush()
+
+    def text(self, tag: str, text: str) -> None:
+        self.w.add_text(tag, text)
         self.w.flush()
 
     def close(self) -> None:
@@ -79,6 +100,12 @@ class Loggers:
     def log(self, step: int, metrics: dict) -> None:
         for lg in self.loggers:
             lg.log(step, metrics)
+
+    def text(self, tag: str, text: str) -> None:
+        """Text for the loggers that show it (TensorBoard: the resolved config, the final meta-test)."""
+        for lg in self.loggers:
+            if hasattr(lg, "text"):
+                lg.text(tag, text)
 
     def close(self) -> None:
         for lg in self.loggers:

@@ -271,6 +271,8 @@ class Trainer:
         cfg = self.cfg
         end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
         log = make_loggers(self.run_dir, purge_after=self.step)
+        if self.step == 0:
+            log.text("config", "```json\n" + cfg.to_json() + "\n```")
         bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
                    disable=not progress, dynamic_ncols=True)
         acc: dict[str, list] = {}
