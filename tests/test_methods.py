@@ -398,3 +398,47 @@ def test_one_writer_per_run_and_one_line_for_a_refused_pickle(data_file, tmp_pat
     assert "\n" not in str(e.value) and "weights_only=False" not in str(e.value)
     with pytest.raises(ConfigError, match="multiple of 'log_every'"):
         _cfg(data_file, "focal", checkpoint_every=15)
+
+
+# -- IDAQ (BASELINES.md §6) ----------------------------------------------------------------------------
+
+
+def test_idaq_selection_and_kept_context_unit_cases():
+    from tcmrl.evaluation import TestView
+    from tcmrl.methods.idaq import IDAQStrategy, farthest_candidate
+
+    # used z's {0}, candidates {1, 3, -2} (d = 1) pick 3; with none used, the first candidate
+    cand = torch.tensor([[[1.0], [3.0], [-2.0]]])
+    assert farthest_candidate(cand, torch.tensor([[[0.0]]])).item() == 1
+    assert farthest_candidate(cand, None).item() == 0
+    # returns -5, -2, -3 with contexts A, B, C keep B, whose z is the final one; a later episode scoring -1
+    # (acting on the kept context) is appended and supplies the final z
+    s = IDAQStrategy(n_cand=2, n_explore=3)
+    s.begin(TestView(agent=None, n=1, rng=np.random.default_rng(0), train_contexts=torch.zeros(4, 1)))
+    A, B, C, D = (torch.tensor([[v]]) for v in (1.0, 2.0, 3.0, 5.0))
+    zs = []
+    for e, (ret, ctx) in enumerate([(-5.0, A), (-2.0, B), (-3.0, C)]):
+        z = s.acting_context(e)
+        zs.append(z)
+        s.end_episode(e, np.array([ret]), ctx, z)
+    assert torch.equal(s.final_context(None), zs[1]) and torch.equal(s.acting_context(3), B)
+    later = s.acting_context(3)
+    s.end_episode(3, np.array([-1.0]), D, later)
+    assert torch.equal(s.final_context(None), later) and torch.equal(s.acting_context(4), (B + D) / 2)
+    assert s.used.shape == (1, 3, 1)  # each exploration episode's z was recorded as used
+
+
+def test_idaq_meta_tests_with_training_task_contexts(data_file, tmp_path):
+    from tcmrl.errors import ConfigError
+    from tcmrl.evaluation import evaluate_run, meta_test
+
+    run = str(tmp_path / "i")
+    Trainer(_cfg(data_file, "idaq", steps=3), run).fit(progress=False)
+    res = evaluate_run(run, splits=("test",))["ood"]
+    assert np.isfinite(res["return"]) and len(res["adaptation_curve"]) == 3
+    agent = Agent.load(run)
+    from tcmrl.envs import get_family
+
+    with pytest.raises(ConfigError, match="training tasks' offline contexts"):
+        meta_test(agent, get_family("point-robot"), [0, 1])
+    assert make_train_config("point-robot", "idaq", variant="native").adapt_episodes == 10

@@ -13,6 +13,8 @@ data, then the deterministic rollout.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -20,16 +22,58 @@ from tcmrl.context import encode, rollout_fields
 from tcmrl.rollout import run_episodes
 
 
+@dataclass
+class TestView:
+    """What a test strategy may use (BASELINES.md E8)."""
+
+    agent: object
+    n: int  # tasks tested at once
+    rng: np.random.Generator
+    train_contexts: torch.Tensor | None  # (n_train, z): each training task's context from its offline data
+
+
+class TestStrategy:
+    """How the adaptation episodes choose their contexts (BASELINES.md E8). This default is Algorithm 2:
+    act on the running context of everything collected in the task (``acting_context`` None), the first
+    t_r steps random, then one deterministic episode on the context of all adaptation transitions."""
+
+    random_explore = True  # t_r uniform random steps at the start
+    deterministic_adaptation = False  # adaptation episodes act deterministically
+    needs_train_contexts = False  # begin() needs the training tasks' offline contexts
+
+    def begin(self, view: TestView) -> None:
+        self.view = view
+
+    def acting_context(self, e: int) -> torch.Tensor | None:
+        """(n, z) context held fixed through adaptation episode ``e``, or None for the running context."""
+        return None
+
+    def end_episode(self, e: int, returns: np.ndarray, episode_context: torch.Tensor,
+                    used: torch.Tensor | None) -> None:
+        """After episode ``e``: its returns (n,), the aggregate of its transitions (n, z), the context it used."""
+
+    def final_context(self, running: torch.Tensor) -> torch.Tensor:
+        """(n, z) context of the deterministic evaluation episode, given the running one."""
+        return running
+
+
 @torch.no_grad()
-def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int = -1, seed: int = 0) -> dict:
-    """Online adaptation on ``task_ids`` (one batch), with the agent's ``MetaPolicy``. Returns per-task
-    arrays (see module doc)."""
+def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int = -1, seed: int = 0,
+              train_contexts: torch.Tensor | None = None) -> dict:
+    """Online adaptation on ``task_ids`` (one batch), with the agent's ``MetaPolicy`` and its method's test
+    strategy (default: Algorithm 2). Returns per-task arrays (see module doc)."""
     from tcmrl.agent import MetaPolicy
+    from tcmrl.errors import ConfigError
 
     task_ids = [int(i) for i in task_ids]
     n, H = len(task_ids), fam.horizon
     t_r = H if explore_steps < 0 else explore_steps
     rng = np.random.default_rng(seed)
+    strategy = agent.method.test_strategy()
+    if strategy.needs_train_contexts and train_contexts is None:
+        raise ConfigError(f"method '{agent.cfg.method}' meta-tests with its training tasks' offline contexts: "
+                          "give the run's dataset (tcmrl evaluate)")
+    strategy.begin(TestView(agent, n, rng, train_contexts))
     policy = MetaPolicy(agent, seed)
     policy.reset(n, adapt_episodes * H + 1)
     running = policy.running
@@ -37,29 +81,32 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
     ep_returns, ep_contexts, ep_lengths = [], [], []
     for e in range(adapt_episodes + 1):
         final = e == adapt_episodes
-        adapted = policy.context()  # the final episode acts on every adaptation transition, unchanged
+        # the final episode acts on a context fixed at its start (default: every adaptation transition)
+        fixed = strategy.final_context(policy.context()) if final else strategy.acting_context(e)
+        deterministic = final or strategy.deterministic_adaptation
 
         def act(obs, t, traj):
-            if final:
-                return policy.act(obs, deterministic=True, context=adapted)
-            if t > 0:  # add the previous step's transition to the running context
+            if not final and t > 0:  # add the previous step's transition to the running context
                 policy.observe(*(traj[k][:, t - 1] for k in ("observations", "actions", "rewards",
                                                               "next_observations")), valid=traj["mask"][:, t - 1])
-            a = policy.act(obs)
-            explore = policy.count().numpy() < t_r
-            a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
+            a = policy.act(obs, deterministic=deterministic, context=fixed)
+            if not final and strategy.random_explore:
+                explore = policy.count().numpy() < t_r
+                a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
             return a
 
         traj = run_episodes(venv, act, H, seed=int(rng.integers(2**31)))
         c_ep = encode(agent.encoder, rollout_fields(traj))  # (n, H, z): the whole episode, once
         m = torch.as_tensor(traj["mask"])
-        ep_contexts.append(agent.method.aggregate(c_ep, m, 1).numpy())
+        ep_context = agent.method.aggregate(c_ep, m, 1)
+        ep_contexts.append(ep_context.numpy())
         ep_returns.append(traj["rewards"].sum(1))
         ep_lengths.append(traj["lengths"])
         if not final:  # the step-wise contexts of this episode give way to the whole episode, last step included
             running.rollback()
             running.extend(c_ep, m)
             running.commit()
+            strategy.end_episode(e, ep_returns[-1], ep_context, fixed)
     venv.close()
     return {"task_ids": np.array(task_ids), "episode_returns": np.stack(ep_returns, 1),
             "final_return": ep_returns[-1], "episode_contexts": np.stack(ep_contexts, 1),
@@ -100,6 +147,13 @@ def offline_trajectory_contexts(agent, data, n_per_task: int, seed: int = 0) -> 
     return data.task_ids, agent.context(w, mask, 2).numpy()
 
 
+def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> torch.Tensor:
+    """(n_tasks, z): each task of ``data`` (TaskData) summarised by the mean context of ``n_per_task`` of its
+    offline trajectories (the training-task contexts a test strategy such as IDAQ's draws from)."""
+    _, c = offline_trajectory_contexts(agent, data, n_per_task, seed)
+    return torch.as_tensor(c).mean(1)
+
+
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
                  n_offline_contexts: int = 10, data: str | None = None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
@@ -125,13 +179,19 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
     arrays: dict[str, np.ndarray] = {}
-    all_data = TaskData.from_dataset(load(resolve_data(run_dir, cfg, data), family=cfg.family), "all")
+    ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
+    all_data = TaskData.from_dataset(ds, "all")
+    train_ctx = None
+    if agent.method.test_strategy().needs_train_contexts:
+        with matmul_precision(cfg.matmul_precision):
+            train_ctx = train_task_contexts(agent, TaskData.from_dataset(ds, "train"), seed=seed)
     with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
         for split in splits:
             ids = fam.test_tasks if split == "test" else fam.train_tasks
             tag = "ood" if split == "test" else "id"
             t0 = time.perf_counter()
-            res = meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed)
+            res = meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed,
+                            train_contexts=train_ctx)
             dt = time.perf_counter() - t0
             rnd = random_policy_return(fam, ids, seed=seed)
             results[tag] = {"return": float(res["final_return"].mean()),

@@ -263,8 +263,11 @@ class Trainer:
     def evaluate(self, split: str = "test", seed: int = 0) -> dict:
         ids = self.family.test_tasks if split == "test" else self.family.train_tasks
         with matmul_precision(self.cfg.matmul_precision):
+            train_ctx = None
+            if self.method.test_strategy().needs_train_contexts:
+                train_ctx = evaluation.train_task_contexts(self.agent, self.data, seed=seed)
             return evaluation.meta_test(self.agent, self.family, ids, self.cfg.adapt_episodes,
-                                        self.cfg.explore_steps, seed=seed)
+                                        self.cfg.explore_steps, seed=seed, train_contexts=train_ctx)
 
     def fit(self, stop_at: int | None = None, progress: bool = True) -> dict:
         """Train until ``cfg.steps`` (or ``stop_at``, to simulate an interruption in tests)."""

@@ -27,6 +27,7 @@ Hooks with defaults (override where the method needs them; BASELINES.md §1 numb
 ``aggregate(c_t, mask, dims)`` (E2) per-transition contexts -> one context; default the masked mean
 ``private_parameters()``       (E6) parameters the method trains itself, left out of the main optimiser
 ``extra_state()`` / ``load_extra_state(st)`` (E6) the state of those optimisers, saved in the checkpoint
+``test_strategy()``            (E8) how meta-testing picks its contexts (default: Algorithm 2)
 """
 
 from __future__ import annotations
@@ -163,6 +164,12 @@ class ContextMethod(nn.Module):
         """(E2) The context of a set of transitions: the masked mean of their c^t over ``dims`` (Eq. 1)."""
         m = mask.unsqueeze(-1).to(c_t.dtype)
         return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)
+
+    def test_strategy(self):
+        """(E8) How meta-testing chooses contexts (``evaluation.TestStrategy``; default: Algorithm 2)."""
+        from tcmrl.evaluation import TestStrategy
+
+        return TestStrategy()
 
     def private_parameters(self) -> list[nn.Parameter]:
         """(E6) Parameters this method updates with its own optimisers inside ``loss``."""
