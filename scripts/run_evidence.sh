@@ -5,7 +5,7 @@
 # Lanes D, E, F (session 4, the SPEC §7 defaults, bf16): point-robot seeds 0-2 (TCMRL, FOCAL, TCMRL no-cycl);
 # Half-Cheetah-Vel TCMRL and FOCAL, seed 0, to the paper's 40k steps (resumable: rerun to continue).
 # Lanes G, I, J (session 5, issue 11): CSRO, UNICORN and ER-TRL on Point-Robot, seeds 0-2, 10k steps, bf16
-# (G: all in one lane; I and J: the same split over two cores). A run directory has one writer (a lock).
+# (G: all in one lane; I and J: the same split over two cores); lane K: IDAQ. A run directory has one writer.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -24,7 +24,8 @@ case "$lane" in
   I) grids="point-robot-csro-s0 point-robot-csro-s1 point-robot-csro-s2" ;;
   J) grids="point-robot-unicorn-s0 point-robot-ertrl-s0 point-robot-unicorn-s1 point-robot-ertrl-s1
             point-robot-unicorn-s2 point-robot-ertrl-s2" ;;
-  *) echo "lane must be one of A-J" >&2; exit 2 ;;
+  K) grids="point-robot-idaq-s0 point-robot-idaq-s1 point-robot-idaq-s2" ;;
+  *) echo "lane must be one of A-K" >&2; exit 2 ;;
 esac
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"
