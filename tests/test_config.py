@@ -89,3 +89,12 @@ def test_unusable_out_is_one_line_exit_2(out, message):
                         "--quiet", "--out", out], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0, r.stderr
     assert f"{out}: cannot use as output directory" in r.stderr and message in r.stderr
+
+
+def test_a_saved_config_names_a_known_family(tmp_path):
+    raw = json.loads(make_train_config("point-robot").to_json())
+    raw["family"] = "../../etc"
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(raw))
+    with pytest.raises(ConfigError, match="config field 'family' = '../../etc' is not a family"):
+        load_config(str(path))

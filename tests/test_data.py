@@ -366,3 +366,18 @@ def test_streamed_save_equals_save_and_validates_each_part(tmp_path, quick_file)
     with pytest.raises(DataError, match="no trajectories for tasks"):  # coverage over all parts
         save_streamed(header, parts[:1], str(tmp_path / "y.h5"))
     assert not (tmp_path / "x.h5").exists() and not (tmp_path / "y.h5").exists()
+
+
+def test_stale_temporaries_of_a_killed_call_are_removed(tmp_path):
+    from tcmrl.data.collect import _remove_stale_temporaries
+
+    path = str(tmp_path / "point-robot-quick.h5")
+    parts = tmp_path / ".point-robot-quick.parts"
+    parts.mkdir()
+    dead, alive = 2 ** 22 + 12345, os.getpid()  # a PID above Linux's pid_max does not exist
+    stale = [tmp_path / f"point-robot-quick.h5.tmp-{dead}", parts / f"chunk000.state.pt.tmp-{dead}"]
+    live = tmp_path / f"point-robot-quick.h5.tmp-{alive}"
+    for f in (*stale, live):
+        f.write_text("x")
+    _remove_stale_temporaries(path)
+    assert not any(f.exists() for f in stale) and live.exists()

@@ -281,6 +281,8 @@ def check(cfg: TrainConfig) -> None:
     from tcmrl.methods import get_method
 
     cls = get_method(cfg.method)
+    if cfg.family not in FAMILY_DEFAULTS:  # also guards the names that become report file names
+        raise ConfigError(f"config field 'family' = {cfg.family!r} is not a family ({', '.join(FAMILY_DEFAULTS)})")
     if not isinstance(cfg.method_config, cls.Config):
         raise ConfigError(f"config field 'method_config' must be a {cls.Config.__name__} for method '{cfg.method}'")
     if cfg.variant not in cls.variants:

@@ -323,6 +323,7 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     if backend not in ("local", "ray"):
         raise ConfigError(f"collect: unknown backend '{backend}' (local | ray)")
     path = dataset_path(out_dir, family, cfg.profile)
+    _remove_stale_temporaries(path)
     if os.path.exists(path):
         existing = storage.load(path, family=family)
         if existing.config != json.loads(json.dumps(dataclasses.asdict(cfg))):
@@ -369,6 +370,7 @@ def merge_shards(family: str, profile: str | None = None, out_dir: str = "datase
     """Write the dataset from finished shards (``tcmrl collect --merge``); refuses if a chunk is missing."""
     cfg = make_config(family, profile, **overrides)
     path = dataset_path(out_dir, family, cfg.profile)
+    _remove_stale_temporaries(path)
     if os.path.exists(path):
         return collect(family, profile, out_dir, progress=False, **overrides)
     fam = get_family(family, seed=cfg.family_seed, split=cfg.split)
@@ -438,6 +440,18 @@ def _run_ray(family, cfg, out_dir, todo, overrides, workers) -> None:
 
     remote = ray.remote(num_cpus=1)(one_chunk)
     ray.get([remote.remote(c.index) for c in todo])
+
+
+def _remove_stale_temporaries(path: str) -> None:
+    """Temporary files of a killed earlier call (``<file>.tmp-<pid>``, beside the dataset and in its parts
+    folder) whose process is gone: removed, so that the resumed call starts clean."""
+    import glob
+
+    folder = os.path.join(os.path.dirname(path) or ".", f".{os.path.basename(path)[:-3]}.parts")
+    for tmp in glob.glob(f"{glob.escape(path)}.tmp-*") + glob.glob(os.path.join(glob.escape(folder), "*.tmp-*")):
+        pid = tmp.rsplit(".tmp-", 1)[-1].split(".")[0]
+        if pid.isdigit() and not os.path.exists(f"/proc/{pid}"):
+            os.remove(tmp)
 
 
 def _save_part(path: str, traj: dict) -> None:

@@ -64,10 +64,18 @@ def export_minari(ds: Dataset, out_dir: str, tasks=None) -> list[str]:
         from minari.data_collector import EpisodeBuffer
     except ImportError:
         raise DataError("Minari export needs the 'minari' package: pip install 'tcmrl[minari]'") from None
+    import re
+
     import gymnasium as gym
 
     from tcmrl.envs import get_family
 
+    for name, value in (("family", ds.family), ("profile", ds.profile)):  # they become path components
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", str(value)) or ".." in str(value):
+            raise DataError(f"{ds.path}: attribute '{name}' = {value!r} is not a plain name")
+    for task in tasks or []:
+        if not 0 <= int(task) < ds.n_tasks:
+            raise DataError(f"--task {task}: the dataset has tasks 0..{ds.n_tasks - 1}")
     os.makedirs(out_dir, exist_ok=True)
     os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(out_dir)
     fam = get_family(ds.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
