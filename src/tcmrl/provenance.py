@@ -36,6 +36,6 @@ def provenance() -> dict:
     import tcmrl
 
     return {"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": sys.argv,
-            "versions": {m: _version(m) for m in ("tcmrl", "torch", "gymnasium", "mujoco", "numpy", "h5py")},
+            "versions": {m: _version(m) for m in (tcmrl.__name__, "torch", "gymnasium", "mujoco", "numpy", "h5py")},
             "python": platform.python_version(), "host": platform.node(), "platform": platform.platform(),
             "git_commit": git_commit(tcmrl.__file__)}
