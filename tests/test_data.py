@@ -1,5 +1,6 @@
 """Offline datasets: collection, storage round-trip, resume after a kill, validation, sampling."""
 
+import json
 import os
 import signal
 import subprocess
@@ -13,6 +14,7 @@ import torch
 
 from tcmrl.data import TaskData, collect, load, make_config, save
 from tcmrl.data.storage import Dataset
+from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError, DataError
 
 TINY = dict(total_steps=400, random_steps=200, update_after=100, checkpoint_every=100, keep_from=200,
@@ -200,11 +202,36 @@ def test_info_and_minari_export(tmp_path, quick_file):
     assert s["tasks"] == {"train": 80, "test": 20} and s["paper_table9_avg_return"] == 7.24
     assert set(s["avg_return_per_checkpoint"]) == {200, 300, 400}
     assert "paper Table 9: 7.24" in format_summary(s)
-    minari = pytest.importorskip("minari")
+    pytest.importorskip("minari")
+    before = os.environ.get("MINARI_DATASETS_PATH")
     ids = export_minari(load(quick_file), str(tmp_path / "m"), tasks=[4])
-    md = minari.load_dataset(ids[0])
-    assert md.total_episodes == 6 and md.total_steps == 120
-    assert "goal" in md.storage.metadata["task_params"]
+    assert os.environ.get("MINARI_DATASETS_PATH") == before  # set only while writing
+    # a Minari user, in a fresh process: load, read the metadata, rebuild the env
+    code = f"""
+import json, minari
+md = minari.load_dataset({ids[0]!r})
+m = md.storage.metadata
+env = md.recover_environment()
+ep = next(md.iterate_episodes())
+ns = minari.namespace.get_namespace_metadata({ids[0].rsplit("/", 1)[0]!r})
+print(json.dumps({{"episodes": md.total_episodes, "steps": md.total_steps, "goal": m["task_params"]["goal"],
+                  "split": m["task_split"], "ckpts": m["episode_checkpoint_ids"], "min": m["ref_min_score"],
+                  "max": m["ref_max_score"], "req": m["requirements"], "env": env.spec.id,
+                  "ns_family": ns["family"], "ns_tasks": len(ns["tasks"]),
+                  "dense": len(ep.infos.get("dense_reward", []))}}))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "m")})
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    ds = load(quick_file)
+    assert r["episodes"] == 6 and r["steps"] == 120 and r["goal"] == ds.task_params["goal"][4].tolist()
+    assert r["split"] == ("test" if ds.is_test[4] else "train") and len(r["ckpts"]) == 6
+    assert r["dense"] == (21 if "dense_rewards" in ds.trajectories else 0)  # sparse: the dense reward per step
+    assert r["min"] <= r["max"] and r["req"][0].startswith("tcmrl==") and r["ns_family"] == ds.family
+    assert r["ns_tasks"] == 100 and r["env"] == get_family(ds.family).env_id
+    with pytest.raises(DataError, match="--task 100"):
+        export_minari(ds, str(tmp_path / "m2"), tasks=[100])
 
 
 # -- sampler ---------------------------------------------------------------------------------------

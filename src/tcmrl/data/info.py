@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
@@ -57,18 +56,28 @@ def format_summary(s: dict) -> str:
 
 
 def export_minari(ds: Dataset, out_dir: str, tasks=None) -> list[str]:
-    """One Minari dataset per task (``tcmrl/<family>-<profile>/task-NNN-v0``), task parameters in
-    the metadata (JSON). Written under ``out_dir`` (it becomes MINARI_DATASETS_PATH)."""
+    """One Minari dataset per task (``tcmrl/<family>-<profile>/task-NNN-v0``) under ``out_dir``.
+
+    Each carries its task's parameters (``task_params``, a JSON object), split, the behaviour checkpoint of
+    every episode (``episode_checkpoint_ids``), ``ref_min_score`` (uniform random actions in that task, 100
+    episodes) and ``ref_max_score`` (the mean return of the data's best behaviour checkpoint), and the
+    requirements to rebuild the env (``recover_environment``); the namespace holds the family, split and
+    task table. Sparse families keep their dense reward per step in ``infos["dense_reward"]``.
+    ``MINARI_DATASETS_PATH`` is set to ``out_dir`` only while writing.
+    """
     try:
         import minari
         from minari.data_collector import EpisodeBuffer
+        from minari.namespace import create_namespace, list_local_namespaces, update_namespace_metadata
     except ImportError:
         raise DataError("Minari export needs the 'minari' package: pip install 'tcmrl[minari]'") from None
     import re
 
     import gymnasium as gym
 
+    from tcmrl import __version__
     from tcmrl.envs import get_family
+    from tcmrl.evaluation import random_policy_return
 
     for name, value in (("family", ds.family), ("profile", ds.profile)):  # they become path components
         if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", str(value)) or ".." in str(value):
@@ -77,28 +86,55 @@ def export_minari(ds: Dataset, out_dir: str, tasks=None) -> list[str]:
         if not 0 <= int(task) < ds.n_tasks:
             raise DataError(f"--task {task}: the dataset has tasks 0..{ds.n_tasks - 1}")
     os.makedirs(out_dir, exist_ok=True)
+    before = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(out_dir)
-    fam = get_family(ds.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
-    tr = ds.trajectories
-    ids = []
-    for task in (tasks if tasks is not None else range(ds.n_tasks)):
-        rows = np.flatnonzero(tr["task_id"] == task)
-        buffers = []
-        for k, n in enumerate(rows):
-            L = int(tr["lengths"][n])
-            obs = np.concatenate([tr["observations"][n, :L], tr["next_observations"][n, L - 1:L]])
-            buffers.append(EpisodeBuffer(id=k, observations=obs, actions=tr["actions"][n, :L],
-                                         rewards=tr["rewards"][n, :L], terminations=tr["terminated"][n, :L],
-                                         truncations=tr["truncated"][n, :L], infos={}))
-        dataset_id = f"tcmrl/{ds.family}-{ds.profile}/task-{task:03d}-v0"
-        task_params = {k: v[task].tolist() for k, v in ds.task_params.items()}  # JSON-able env spec
-        env = gym.make(fam.env_id, task=task_params)
-        md = minari.create_dataset_from_buffers(
-            dataset_id, buffers, env=env, eval_env=env, algorithm_name=f"tcmrl behaviour SAC ({ds.profile})",
-            author="tcmrl", author_email="n/a", code_permalink="https://pypi.org/project/tcmrl/",
-            description=f"tcmrl {ds.family} task {task} ({'test' if ds.is_test[task] else 'train'}) "
-                        f"from {os.path.basename(ds.path or '')}; task parameters in metadata 'task_params'")
-        md.storage.update_metadata({"task_params": json.dumps(task_params),
-                                    "task_split": "test" if ds.is_test[task] else "train"})
-        ids.append(dataset_id)
+    try:
+        fam = get_family(ds.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
+        tr = ds.trajectories
+        namespace = f"tcmrl/{ds.family}-{ds.profile}"
+        table = {str(k): {"split": "test" if ds.is_test[k] else "train",
+                          **{p: v[k].tolist() for p, v in ds.task_params.items()}} for k in range(ds.n_tasks)}
+        ns_meta = {"description": f"tcmrl {ds.family} ({ds.profile} profile): one dataset per task",
+                   "family": ds.family, "profile": ds.profile, "split": ds.split, "tasks": table}
+        if namespace in list_local_namespaces():
+            update_namespace_metadata(namespace, **ns_meta)
+        else:
+            create_namespace(namespace, **ns_meta)
+        requirements = [f"tcmrl=={__version__}", "gymnasium[mujoco]>=1.0"]
+        ids = []
+        for task in (tasks if tasks is not None else range(ds.n_tasks)):
+            task = int(task)
+            rows = np.flatnonzero(tr["task_id"] == task)
+            buffers = []
+            for k, n in enumerate(rows):
+                L = int(tr["lengths"][n])
+                obs = np.concatenate([tr["observations"][n, :L], tr["next_observations"][n, L - 1:L]])
+                infos = {}
+                if "dense_rewards" in tr:  # per step, aligned with observations (the reset step: 0)
+                    infos["dense_reward"] = np.concatenate([[0.0], tr["dense_rewards"][n, :L]]).astype(np.float32)
+                buffers.append(EpisodeBuffer(id=k, observations=obs, actions=tr["actions"][n, :L],
+                                             rewards=tr["rewards"][n, :L], terminations=tr["terminated"][n, :L],
+                                             truncations=tr["truncated"][n, :L], infos=infos))
+            dataset_id = f"{namespace}/task-{task:03d}-v0"
+            task_params = {k: v[task].tolist() for k, v in ds.task_params.items()}  # JSON-able env spec
+            env = gym.make(fam.env_id, task=task_params)
+            returns = tr["rewards"][rows].sum(1)
+            ckpts = tr["checkpoint_id"][rows]
+            best = max(float(returns[ckpts == c].mean()) for c in np.unique(ckpts))
+            rnd = float(random_policy_return(fam, [task] * 100, seed=task).mean())
+            md = minari.create_dataset_from_buffers(
+                dataset_id, buffers, env=env, eval_env=env, algorithm_name=f"tcmrl behaviour SAC ({ds.profile})",
+                author="tcmrl", author_email="n/a", code_permalink="https://pypi.org/project/tcmrl/",
+                ref_min_score=rnd, ref_max_score=best, requirements=requirements,
+                description=f"tcmrl {ds.family} task {task} ({'test' if ds.is_test[task] else 'train'}) "
+                            f"from {os.path.basename(ds.path or '')}; task parameters in metadata 'task_params'")
+            md.storage.update_metadata({"task_params": task_params,
+                                        "task_split": "test" if ds.is_test[task] else "train",
+                                        "episode_checkpoint_ids": ckpts.tolist()})
+            ids.append(dataset_id)
+    finally:
+        if before is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = before
     return ids
