@@ -33,9 +33,9 @@ def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
     from tcmrl.analysis.report import report
     from tcmrl.data import collect, load
     from tcmrl.data.info import format_summary, summary
-    from tcmrl.methods import METHODS
+    from tcmrl.methods import FLAGSHIP, METHODS
 
-    methods = [m for m, cls in METHODS.items() if cls.in_quickstart]
+    methods = sorted((m for m, cls in METHODS.items() if cls.in_quickstart), key=lambda m: (m != FLAGSHIP, m))
     names = " and ".join(METHODS[m].paper_name for m in methods)
 
     t0 = time.time()
