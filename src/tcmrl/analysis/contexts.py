@@ -84,15 +84,18 @@ def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, p
         colour = {t: plt.cm.hsv(k / max(len(uniq), 1)) for k, t in enumerate(uniq)}
     fig = plt.figure(figsize=(6.5, 5.5))
     ax = fig.add_subplot(111, projection="3d" if dim == 3 else None)
-    for test, marker, lab in ((False, "o", "train tasks"), (True, "x", "test tasks")):
+    for test, marker in ((False, "o"), (True, "x")):
         sel = is_test == test
         if not sel.any():
             continue
         cols = [colour[t] for t in task_ids[sel]]
         pts = emb[sel].T
-        ax.scatter(*pts, c=cols, marker=marker, s=18 if not test else 30, label=lab, alpha=0.8)
+        ax.scatter(*pts, c=cols, marker=marker, s=18 if not test else 30, alpha=0.8)
     ax.set_title(title or f"t-SNE ({dim}-D) of contexts, coloured by task", fontsize=9)
-    ax.legend(loc="best")
+    from matplotlib.lines import Line2D  # markers in a neutral colour: colour means the task, not the split
+
+    ax.legend(handles=[Line2D([], [], ls="", marker=m, color="0.3", label=lab)
+                       for m, lab in (("o", "train tasks"), ("x", "test tasks"))], loc="best")
     if task_scalar is not None:
         sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(float(np.min(task_scalar)),
                                                                       float(np.max(task_scalar))))

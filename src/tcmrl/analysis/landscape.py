@@ -133,14 +133,20 @@ def _plot(A, B, L, res, path):
 
     fig = plt.figure(figsize=(11, 4.5))
     ax = fig.add_subplot(1, 2, 1)
-    cs = ax.contourf(A, B, L, levels=30, cmap="viridis")
-    fig.colorbar(cs, ax=ax, label="encoder loss")
+    # the loss above its grid minimum on a log scale: a linear scale spends its colours on the rim
+    excess = L - L.min() + 1e-6 * max(1.0, abs(float(L.min())))
+    levels = np.geomspace(excess.min(), excess.max(), 30) if excess.max() > excess.min() else 30
+    cs = ax.contourf(A, B, excess, levels=levels, cmap="viridis", norm=matplotlib.colors.LogNorm())
+    fig.colorbar(cs, ax=ax, label=f"encoder loss − {L.min():.4g} (log scale)")
     ax.plot(0, 0, "r+", ms=12)
     ax.set_xlabel("direction 1 (filter-normalised)")
     ax.set_ylabel("direction 2")
     ax.set_title(f"{res['method']} on {res['family']}: loss landscape")
     ax3 = fig.add_subplot(1, 2, 2, projection="3d")
     ax3.plot_surface(A, B, L, cmap="viridis", linewidth=0)
+    ax3.set_xlabel("direction 1")
+    ax3.set_ylabel("direction 2")
+    ax3.set_zlabel("encoder loss")
     ax3.set_title(f"sharpness({res['eps']}) {res['sharpness']:.3g}, cond {res['hessian_condition_number']:.3g}")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

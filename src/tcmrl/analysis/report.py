@@ -23,7 +23,7 @@ import numpy as np
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.config import config_from_dict, make_train_config
-from tcmrl.envs import paper_family
+from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import atomic_open
 from tcmrl.methods import get_method
@@ -199,7 +199,7 @@ def _plot_curves(groups: dict, out_dir: str) -> list[str]:
             ax.axhline(rnd, color="grey", ls="--", lw=1, label="random policy")
             ax.set_xticks(x, [f"{k}" + (" (t_r random)" if k == 1 else " (eval)" if k == len(x) else "")
                               for k in x])
-            ax.set_xlabel("episode (the first starts with t_r random steps; the last is the deterministic evaluation)")
+            ax.set_xlabel("episode")
             ax.set_title(title)
             ax.grid(alpha=0.3)
         axes[0].set_ylabel("return")
@@ -400,7 +400,7 @@ def figures_section(ctx: ReportContext) -> list[str]:
             path = plot_tsne(c[pick].reshape(-1, c.shape[-1]), np.repeat(ids[pick], c.shape[1]),
                              np.repeat(test[pick], c.shape[1]), os.path.join(out_dir, f"tsne-{family}-{method}.png"),
                              title=f"{method} on {family}: t-SNE of contexts (dots train, crosses test tasks)",
-                             task_scalar=scal, scalar_name="task parameter (1-D summary)")
+                             task_scalar=scal, scalar_name=FAMILIES[family].task_scalar_name)
             md.append(f"![t-SNE]({os.path.basename(path)})")
     return md
 

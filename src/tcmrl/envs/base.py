@@ -65,6 +65,7 @@ class FamilySpec:
     sample_params: Callable[[np.random.Generator, int], list[TaskParams]]
     # 1-D summary of a task used for the evenly spaced ("interpolate") split and for plots.
     task_scalar: Callable[[TaskParams], float] | None = None
+    task_scalar_name: str = "task parameter"  # what task_scalar measures (plot labels)
     has_dense_reward: bool = False  # sparse family: critic trains on info["dense_reward"]
     make_vector: Callable[[list[TaskParams]], gym.vector.VectorEnv] | None = None
     description: str = ""
