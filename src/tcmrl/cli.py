@@ -309,6 +309,41 @@ def cmd_landscape(args) -> int:
     return 0
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line (``tcmrl train: error: ...``) and exit 2, like every other
+    refusal of the CLI."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _int_in(lo: int, hi: int | None = None):
+    """An argparse type: an int in [lo, hi]."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo or (hi is not None and v > hi):
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi if hi is not None else '∞'}), got {v}")
+        return v
+    return parse
+
+
+SEED = _int_in(0, 2**31 - 1)  # numpy / torch seeds; the same rule for every command
+POSITIVE, NONNEG = _int_in(1), _int_in(0)
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
 def _method_in(argv: list[str] | None) -> str | None:
     """The value of --method in ``argv`` (so that ``train --method X --help`` describes X)."""
     argv = sys.argv[1:] if argv is None else argv
@@ -321,14 +356,14 @@ def _method_in(argv: list[str] | None) -> str | None:
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="tcmrl", description=__doc__.splitlines()[0])
+    p = _Parser(prog="tcmrl", description=__doc__.splitlines()[0])
     p.add_argument("--version", action="version", version=_version())
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     e = sub.add_parser("envs", help="list the task families with their sizes and measured speed")
     e.add_argument("--family", action="append", help="only this family (repeatable)")
-    e.add_argument("--seed", type=int, default=0, help="task seed (default 0)")
-    e.add_argument("--seconds", type=float, default=0.5, help="time spent measuring each speed")
+    e.add_argument("--seed", type=SEED, default=0, help="task seed (default 0)")
+    e.add_argument("--seconds", type=_positive_float, default=0.5, help="time spent measuring each speed")
     e.set_defaults(func=cmd_envs)
 
     c = sub.add_parser("collect", help="generate an offline dataset (behaviour SAC + rollouts); resumable")
@@ -343,7 +378,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     c.add_argument("--merge", action="store_true", help="write the dataset from finished shards")
     c.add_argument("--backend", default="local", help="local | ray (one Ray task per chunk, then merge; "
                    "RAY_ADDRESS joins a cluster, which needs a shared file system for --out)")
-    c.add_argument("--workers", type=int, default=0, help="CPUs of a new local Ray instance (0 = all)")
+    c.add_argument("--workers", type=NONNEG, default=0, help="CPUs of a new local Ray instance (0 = all)")
     c.set_defaults(func=cmd_collect)
 
     d = sub.add_parser("data", help="inspect or export a dataset file")
@@ -355,7 +390,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     dm = dsub.add_parser("export-minari", help="one Minari dataset per task")
     dm.add_argument("file")
     dm.add_argument("--out", required=True, help="directory for the Minari datasets")
-    dm.add_argument("--task", type=int, action="append", help="only this task id (repeatable)")
+    dm.add_argument("--task", type=NONNEG, action="append", help="only this task id (repeatable)")
     d.set_defaults(func=cmd_data)
 
     from tcmrl.methods import DEFAULT_METHOD, METHODS
@@ -370,8 +405,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     t.add_argument("--out", help="run directory")
     t.add_argument("--config", help="a saved run's config.json: train it again (to --out), with --set changes")
     t.add_argument("--print-config", action="store_true", help="print the resolved config as JSON and exit")
-    t.add_argument("--steps", type=int, help="gradient steps (default: the family's paper budget)")
-    t.add_argument("--seed", type=int)
+    t.add_argument("--steps", type=POSITIVE, help="gradient steps (default: the family's paper budget)")
+    t.add_argument("--seed", type=SEED)
     t.add_argument("--preset", help="peer-equivalent | quick | tiny")
     t.add_argument("--variant", default="full", help="the method's variant by name (TCMRL: no-cm, no-cycl, ...)")
     for flag, name in _variant_flags().items():
@@ -383,16 +418,16 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     ev = sub.add_parser("evaluate", help="meta-test a run (Algorithm 2) on test and training tasks")
     ev.add_argument("run", help="run directory")
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=SEED, default=0)
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.set_defaults(func=cmd_evaluate)
 
     ro = sub.add_parser("rollout", help="act with a trained run in chosen tasks and print each episode's return")
     ro.add_argument("run", help="run directory")
-    ro.add_argument("--task", type=int, action="append", help="task id (repeatable; default: the test tasks)")
-    ro.add_argument("--episodes", type=int, default=3, help="episodes per task, the last deterministic (default 3)")
-    ro.add_argument("--seed", type=int, default=0)
+    ro.add_argument("--task", type=NONNEG, action="append", help="task id (repeatable; default: the test tasks)")
+    ro.add_argument("--episodes", type=POSITIVE, default=3, help="episodes per task, the last deterministic")
+    ro.add_argument("--seed", type=SEED, default=0)
     ro.add_argument("--gif", help="also write one deterministic episode of the first task as an animated GIF "
                     "(MuJoCo families; off-screen GL via MUJOCO_GL, default egl)")
     ro.set_defaults(func=cmd_rollout)
@@ -401,24 +436,24 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     bsub = b.add_subparsers(dest="bench_command", required=True, metavar="BENCH_COMMAND")
     bt = bsub.add_parser("train", help="steps/s, peak memory, FLOPs/step and FLOP/s vs sgemm peak")
     bt.add_argument("--config", action="append", help="bench config name (repeatable)")
-    bt.add_argument("--steps", type=int, default=20)
-    bt.add_argument("--warmup", type=int, default=3)
-    bt.add_argument("--threads", type=int, default=0, help="torch threads (default: all cores)")
+    bt.add_argument("--steps", type=POSITIVE, default=20)
+    bt.add_argument("--warmup", type=NONNEG, default=3)
+    bt.add_argument("--threads", type=NONNEG, default=0, help="torch threads (default: all cores)")
     bt.add_argument("--json", action="store_true")
     bo = bsub.add_parser("overhead", help="the flagship method's step time over the reference baseline's "
                          "(alternating blocks, one process)")
     bo.add_argument("--family", default="point-robot")
     bo.add_argument("--data", help="dataset file (default: a cached quick collection)")
-    bo.add_argument("--steps", type=int, default=20, help="steps per block")
-    bo.add_argument("--rounds", type=int, default=5)
-    bo.add_argument("--threads", type=int, default=0)
+    bo.add_argument("--steps", type=POSITIVE, default=20, help="steps per block")
+    bo.add_argument("--rounds", type=POSITIVE, default=5)
+    bo.add_argument("--threads", type=NONNEG, default=0)
     bo.add_argument("--matmul-precision", default="ieee", choices=MATMUL_PRECISIONS,
                     help="both trainers' matmul_precision (default ieee)")
     bo.add_argument("--json", action="store_true")
     be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")
     be.add_argument("--family", default="point-robot")
     be.add_argument("--data", help="dataset file (default: a cached quick collection)")
-    be.add_argument("--threads", type=int, default=0)
+    be.add_argument("--threads", type=NONNEG, default=0)
     be.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
@@ -437,19 +472,19 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")
     sw.add_argument("grid", help="grid file (JSON), see tcmrl.sweep")
     sw.add_argument("--backend", default="local", help="local (process pool) | ray")
-    sw.add_argument("--workers", type=int, default=0, help="parallel trials (default: cores)")
+    sw.add_argument("--workers", type=NONNEG, default=0, help="parallel trials (default: cores)")
     sw.set_defaults(func=cmd_sweep)
 
     q = sub.add_parser("quickstart", help="the whole pipeline on Point-Robot in a few minutes")
     q.add_argument("--out", default="quickstart", help="output folder (default: quickstart)")
-    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--seed", type=SEED, default=0)
     q.set_defaults(func=cmd_quickstart)
 
     la = sub.add_parser("landscape", help="encoder-loss landscape around a trained run (Table 7, Fig. 11)")
     la.add_argument("run")
-    la.add_argument("--grid", type=int, default=21)
-    la.add_argument("--eps", type=float, default=0.1)
-    la.add_argument("--seed", type=int, default=0)
+    la.add_argument("--grid", type=_int_in(3, 201), default=21)
+    la.add_argument("--eps", type=_positive_float, default=0.1)
+    la.add_argument("--seed", type=SEED, default=0)
     la.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     la.set_defaults(func=cmd_landscape)
 

@@ -309,8 +309,8 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
     try:
         with open(path) as fh:
             raw = json.load(fh)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the {what} file ({e})") from None
+    except (OSError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
+        raise ConfigError(f"{path}: cannot read the {what} file ({type(e).__name__}: {e})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the {what} file must hold a JSON object")
     bad = sorted(set(raw) - allowed)
@@ -369,6 +369,6 @@ def load_config(path: str) -> TrainConfig:
     try:
         with open(path) as fh:
             raw = json.load(fh)
-    except (OSError, json.JSONDecodeError) as e:
-        raise ConfigError(f"{path}: cannot read the config file ({e})") from None
+    except (OSError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
+        raise ConfigError(f"{path}: cannot read the config file ({type(e).__name__}: {e})") from None
     return config_from_dict(raw, path)
