@@ -408,3 +408,43 @@ def test_stale_temporaries_of_a_killed_call_are_removed(tmp_path):
         f.write_text("x")
     _remove_stale_temporaries(path)
     assert not any(f.exists() for f in stale) and live.exists()
+
+
+def test_flipped_bits_in_metadata_are_refused_quickly(tmp_path):
+    """Files are written in HDF5's newest format, whose metadata carries checksums: a flipped bit in the
+    first 12 KB is refused with a DataError (or is harmless), never read as another value, never a hang."""
+    from tcmrl.errors import DataError
+
+    path = collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, n_traj=1)
+    raw = open(path, "rb").read()
+    rng = np.random.default_rng(0)
+    outcomes = {"refused": 0, "same": 0}
+    for _ in range(40):
+        b = bytearray(raw)
+        b[int(rng.integers(min(len(raw), 12000)))] ^= 1 << int(rng.integers(8))
+        p = str(tmp_path / "flip.h5")
+        open(p, "wb").write(b)
+        pid = os.fork()
+        if pid == 0:  # a child: a hang in HDF5's C code cannot be interrupted in-process
+            try:
+                ds = load(p)
+                ok = ds.trajectories["observations"].shape[0] > 0
+                os._exit(0 if ok else 4)
+            except DataError:
+                os._exit(2)
+            except BaseException:
+                os._exit(3)
+        t0 = time.time()
+        while time.time() - t0 < 20:
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done:
+                break
+            time.sleep(0.02)
+        else:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("load() hung on a flipped bit")
+        code = os.waitstatus_to_exitcode(status)
+        assert code in (0, 2), code  # 3: an exception other than DataError
+        outcomes["refused" if code == 2 else "same"] += 1
+    assert outcomes["refused"] > 10

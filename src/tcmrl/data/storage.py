@@ -114,7 +114,7 @@ def _atomic_h5(path: str, write) -> None:
     """Run ``write(h5py.File)`` on a temp file, fsync it and rename it to ``path``."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as f:
+        with h5py.File(tmp, "w", libver="latest") as f:  # the newest format checksums its metadata
             write(f)
             f.flush()
         with open(tmp, "rb+") as fh:
@@ -213,6 +213,15 @@ def read_split(path: str) -> dict:
 
 
 def load(path: str, family: str | None = None, verify: bool = True) -> Dataset:
+    try:
+        return _load(path, family, verify)
+    except (KeyError, RuntimeError, OSError) as e:  # h5py's words for damaged metadata (files of this version
+        # carry metadata checksums: a flipped bit is refused here instead of being read or spinning)
+        raise DataError(f"{path}: corrupt HDF5 file ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                        ) from None
+
+
+def _load(path: str, family: str | None, verify: bool) -> Dataset:
     """Read and validate a dataset file; every problem is a ``DataError`` naming the file and field."""
     if not os.path.isfile(path):
         raise DataError(f"{path}: no such dataset file")
