@@ -277,3 +277,18 @@ def test_plot_training_curves(tiny_sweep, tmp_path, capsys):
     assert steps == [2, 4] and n == 2
     assert mean[0] == pytest.approx((r0[0]["eval/return_ood"] + r1[0]["eval/return_ood"]) / 2)
     assert main(["plot", runs[0], "--out", str(out)]) == 2  # eval_every = 0: nothing to plot, one line
+
+
+def test_iqm_and_probability_of_improvement_against_loops():
+    from tcmrl.analysis.report import iqm, probability_of_improvement
+
+    rng = np.random.default_rng(0)
+    for n in (4, 8, 12):
+        x = rng.normal(size=n)
+        s = np.sort(x)
+        k = n // 4
+        assert iqm(x) == pytest.approx(s[k:n - k].mean())  # the middle 50% (n divisible by 4)
+    x, y = rng.integers(0, 3, 7), rng.integers(0, 3, 5)
+    loop = sum((a > b) + 0.5 * (a == b) for a in x for b in y) / (len(x) * len(y))
+    assert probability_of_improvement(x, y) == pytest.approx(loop)
+    assert probability_of_improvement([1.0], [0.0]) == 1.0 and probability_of_improvement([1.0], [1.0]) == 0.5

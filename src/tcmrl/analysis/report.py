@@ -26,7 +26,7 @@ from tcmrl.config import config_from_dict, make_train_config
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import atomic_open
-from tcmrl.methods import get_method
+from tcmrl.methods import DEFAULT_METHOD, get_method
 from tcmrl.paper import table2_returns, table9_dataset_returns
 
 
@@ -347,6 +347,55 @@ def online_contexts_section(ctx: ReportContext) -> list[str]:
     return md
 
 
+def iqm(x) -> float:
+    """Interquartile mean: the mean of the middle 50% (scipy's trimmed mean at 25% each side; Agarwal et
+    al., 2021, rliable)."""
+    from scipy.stats import trim_mean
+
+    return float(trim_mean(np.asarray(x, dtype=np.float64), 0.25))
+
+
+def probability_of_improvement(x, y) -> float:
+    """P(X > Y) for one run X of a method and one Y of another, ties counting half (the Mann-Whitney U
+    statistic over n·m; rliable's probability of improvement on one task)."""
+    x, y = np.asarray(x, dtype=np.float64)[:, None], np.asarray(y, dtype=np.float64)[None, :]
+    return float(((x > y) + 0.5 * (x == y)).mean())
+
+
+def aggregate_section(ctx: ReportContext) -> list[str]:
+    """Across families: normalised scores (0 = random policy, 1 = the paper's TCMRL on that family), their
+    IQM over all runs of a method, and the probability of improvement between methods averaged over the
+    families both ran (families as tasks, as rliable does)."""
+    paper = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
+    scores = defaultdict(dict)  # method -> family -> normalised OOD returns of its seeds
+    for (family, method), rs in ctx.main.items():
+        top = paper.get((paper_family(family), "ood", get_method(DEFAULT_METHOD).paper_name))
+        if top is None:
+            continue
+        vals = [(r["res"]["ood"]["return"] - r["res"]["ood"]["random_policy_return"])
+                / (top - r["res"]["ood"]["random_policy_return"]) for r in rs]
+        scores[method][family] = vals
+    if len(scores) < 2:
+        return []
+    methods = sorted(scores)
+    md = ["", "## Aggregate over families: IQM and probability of improvement (OOD)", "",
+          "Normalised score per run: (return − random policy) / (the paper's TCMRL − random policy), so 0 is "
+          "random and 1 the paper's TCMRL on that family. IQM: interquartile mean over all runs of a method. "
+          "P(row > column): probability that a run of the row method beats one of the column method, "
+          "averaged over the families both have (Agarwal et al., 2021). Few seeds: read as descriptive.", "",
+          "| method | families | runs | IQM | " + " | ".join(f"P(> {m})" for m in methods) + " |",
+          "|---|---|---|---|" + "---|" * len(methods)]
+    for m in methods:
+        allv = [v for f in scores[m].values() for v in f]
+        cells = []
+        for o in methods:
+            common = sorted(set(scores[m]) & set(scores[o]))
+            cells.append("—" if o == m or not common else
+                         f"{np.mean([probability_of_improvement(scores[m][f], scores[o][f]) for f in common]):.2f}")
+        md.append(f"| {m} | {len(scores[m])} | {len(allv)} | {iqm(allv):.3f} | " + " | ".join(cells) + " |")
+    return md
+
+
 def table8_cost_section(ctx: ReportContext) -> list[str]:
     """Table 8: cost per run on this machine."""
     main, md = ctx.main, []
@@ -410,8 +459,8 @@ def landscape_section(ctx: ReportContext) -> list[str]:
     return _landscape_table(ctx.main, ctx.out_dir)
 
 # The report, top to bottom: each builder returns its markdown lines (and writes its CSV / figures).
-SECTIONS = [table2_returns_section, method_tables_section, table1_contexts_section, online_contexts_section,
-            table8_cost_section, table9_datasets_section, figures_section, landscape_section]
+SECTIONS = [table2_returns_section, aggregate_section, method_tables_section, table1_contexts_section,
+            online_contexts_section, table8_cost_section, table9_datasets_section, figures_section, landscape_section]
 
 
 def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
