@@ -269,3 +269,18 @@ def test_csv_log_is_wide_and_reads_the_long_files_of_older_runs(tmp_path):
                                             ["300", "1.0", ""]]
     assert (tb_tag("loss_q"), tb_tag("L_Cm"), tb_tag("alpha"), tb_tag("eval/return_ood")) == (
         "losses/loss_q", "losses/L_Cm", "charts/alpha", "eval/return_ood")
+
+
+def test_progress_off_a_terminal_is_plain_lines(capsys):
+    from tcmrl.progress import PlainProgress, progress_bar
+
+    bar = progress_bar(total=10, desc="train x", unit="step")  # pytest's stderr is not a terminal
+    assert isinstance(bar, PlainProgress)
+    bar.every = 0.0
+    bar.update(4)
+    bar.set_postfix(loss=1.5)
+    bar.update(6)
+    bar.close()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3 and "train x: 4/10 step" in lines[0] and "10/10 step" in lines[-1]
+    assert "loss=1.5" in lines[1] and "\r" not in "".join(lines)

@@ -26,7 +26,9 @@ def _train_eval(args):
     from tcmrl.config import make_train_config
     from tcmrl.train import train_and_evaluate
 
-    return train_and_evaluate(make_train_config("point-robot", method, preset="quick", data=data, seed=seed), run)
+    os.environ["TCMRL_PLAIN_PROGRESS"] = "1"  # two workers, one terminal: a line every 30 s each, no bars
+    return train_and_evaluate(make_train_config("point-robot", method, preset="quick", data=data, seed=seed), run,
+                              progress=True)
 
 
 def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:

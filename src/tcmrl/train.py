@@ -26,7 +26,6 @@ import time
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from tcmrl import evaluation
 from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint, write_run_info
@@ -40,6 +39,7 @@ from tcmrl.loggers import make_loggers
 from tcmrl.methods import ContextBatch, get_method
 from tcmrl.nets import bf16_matmul_supported, matmul_precision
 from tcmrl.optim import Adam
+from tcmrl.progress import progress_bar
 from tcmrl.rl import BACKBONES
 
 __all__ = ["CHECKPOINT", "Trainer", "train", "train_and_evaluate"]
@@ -276,8 +276,8 @@ class Trainer:
         log = make_loggers(self.run_dir, purge_after=self.step)
         if self.step == 0:
             log.text("config", "```json\n" + cfg.to_json() + "\n```")
-        bar = tqdm(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
-                   disable=not progress, dynamic_ncols=True)
+        bar = progress_bar(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
+                           disable=not progress)
         acc: dict[str, list] = {}
         t_last, s_last = time.perf_counter(), self.step
         try:

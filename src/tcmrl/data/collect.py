@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from tcmrl.data import storage
 from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
@@ -35,6 +34,7 @@ from tcmrl.envs import get_family
 from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
 from tcmrl.files import atomic_open, atomic_path, ensure_dir
+from tcmrl.progress import progress_bar
 from tcmrl.rollout import run_episodes, vector_step
 
 POINT_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind")
@@ -168,7 +168,7 @@ class _Chunk:
 class Collector:
     """Runs the behaviour training and the rollouts for one chunk of tasks."""
 
-    def __init__(self, cfg: CollectConfig, fam, chunk: _Chunk, feats: np.ndarray, progress: tqdm | None):
+    def __init__(self, cfg: CollectConfig, fam, chunk: _Chunk, feats: np.ndarray, progress):
         self.cfg, self.fam, self.chunk, self.progress = cfg, fam, chunk, progress
         ids = chunk.task_ids
         self.n = len(ids)
@@ -345,8 +345,8 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     mine = chunks if shard is None else [c for c in chunks if c.index % shard[1] == shard[0]]
     t0 = time.time()
     todo = [c for c in mine if not os.path.exists(c.part_path)]
-    bar = tqdm(total=len(todo) and sum(len(c.task_ids) for c in todo) * cfg.total_steps, unit="env step",
-               desc=f"collect {family}/{cfg.profile}", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=len(todo) and sum(len(c.task_ids) for c in todo) * cfg.total_steps, unit="env step",
+                       desc=f"collect {family}/{cfg.profile}", disable=not progress)
     for c in todo:
         bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
         col = Collector(cfg, fam, c, task_features(fam), bar)
