@@ -88,6 +88,14 @@ def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> N
         avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return
+    # the networks: ~10 MLPs of n_hidden layers (policy, Q ensemble, V, V target, D, the encoder, a method's
+    # estimators), each weight with its gradient and two Adam moments (16 bytes)
+    width = max(cfg.hidden, cfg.enc_hidden)
+    weights = 10 * (max(cfg.n_hidden, cfg.enc_layers, 1) * width * width + width * (2 * obs_dim + act_dim + cfg.latent))
+    if 16 * weights > 0.8 * avail:
+        raise ConfigError(f"config: networks of width {width} and {max(cfg.n_hidden, cfg.enc_layers)} layers need "
+                          f"~{16 * weights / 2**30:.0f} GiB, more than this machine's {avail / 2**30:.1f} GiB "
+                          "(lower 'hidden' / 'enc_hidden' or 'n_hidden')")
     if need > 0.8 * avail:
         raise ConfigError(f"config: a meta-batch of {cfg.meta_batch} tasks x {cfg.n_ctx_traj} context sequences of "
                           f"{T} transitions needs ~{need / 2**30:.1f} GiB for the encoder alone, more than this "
