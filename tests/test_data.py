@@ -139,6 +139,11 @@ def test_bad_files_give_clear_errors(tmp_path, quick_file):
     with pytest.raises(DataError, match="'schema_version' is 99"):
         load(p)
     save(ds, p)
+    with h5py.File(p, "a") as f:  # a relabelled file: 2-D point-robot arrays named as cheetah-vel
+        f.attrs["family"] = "cheetah-vel"
+    with pytest.raises(DataError, match="attribute 'obs_dim' = 2 does not fit family 'cheetah-vel' \\(20\\)"):
+        load(p)
+    save(ds, p)
     with h5py.File(p, "a") as f:  # flip data without updating the checksum
         f["trajectories/rewards"][0, 0] += 1.0
     with pytest.raises(DataError, match="'trajectories/rewards' fails its checksum"):

@@ -271,11 +271,26 @@ def _load(path: str, family: str | None, verify: bool) -> Dataset:
 def validate(ds: Dataset, path: str | None = None) -> None:
     """Shapes, dtypes, value ranges and task coverage; raise ``DataError`` naming the field."""
     where = path or ds.path or f"dataset[{ds.family}]"
+    _check_family(ds, where)
     _check_trajectories(ds.trajectories, ds, where)
     seen = np.zeros(ds.n_tasks, bool)
     seen[np.unique(ds.trajectories["task_id"])] = True
     _check_coverage(seen, ds, where)
     _check_tasks(ds, where)
+
+
+def _check_family(ds: Dataset, where: str) -> None:
+    """The arrays fit the family the file names (a relabelled file is refused, not trained on)."""
+    from tcmrl.envs import FAMILIES
+
+    spec = FAMILIES.get(ds.family)
+    if spec is None:
+        raise DataError(f"{where}: attribute 'family' = {ds.family!r} is not a family ({', '.join(FAMILIES)})")
+    for name, want in (("obs_dim", spec.obs_dim), ("act_dim", spec.act_dim), ("horizon", spec.horizon),
+                       ("n_tasks", spec.n_tasks)):
+        got = ds.n_tasks if name == "n_tasks" else getattr(ds, name)
+        if got != want:
+            raise DataError(f"{where}: attribute '{name}' = {got} does not fit family '{ds.family}' ({want})")
 
 
 def _check_trajectories(tr: dict, ds: Dataset, where: str) -> None:
