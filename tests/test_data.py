@@ -453,3 +453,16 @@ def test_flipped_bits_in_metadata_are_refused_quickly(tmp_path):
         assert code in (0, 2), code  # 3: an exception other than DataError
         outcomes["refused" if code == 2 else "same"] += 1
     assert outcomes["refused"] > 10
+
+
+def test_a_collection_that_made_nothing_does_not_block_the_corrected_command(tmp_path):
+    from tcmrl.data.collect import _claim_parts_dir
+
+    parts = tmp_path / ".point-robot-quick.parts"
+    parts.mkdir()
+    _claim_parts_dir(str(parts), make_config("point-robot", "quick", n_traj=2))  # then it crashed at once
+    _claim_parts_dir(str(parts), make_config("point-robot", "quick", n_traj=3))  # the corrected command
+    assert '"n_traj": 3' in (parts / "config.json").read_text()
+    (parts / "chunk000.state.pt").write_bytes(b"x")  # once something exists, another config is refused
+    with pytest.raises(ConfigError, match="different config"):
+        _claim_parts_dir(str(parts), make_config("point-robot", "quick", n_traj=4))

@@ -391,10 +391,14 @@ def _claim_parts_dir(parts_dir: str, cfg: CollectConfig) -> None:
     cfg_json = json.dumps(dataclasses.asdict(cfg), sort_keys=True, indent=1)
     if os.path.exists(cfg_path):
         with open(cfg_path) as fh:
-            if fh.read() != cfg_json:
-                raise ConfigError(f"{cfg_path}: an unfinished collection with a different config is there; "
-                                  f"remove {parts_dir} to start over")
-        return
+            same = fh.read() == cfg_json
+        if same:
+            return
+        work = [f for f in os.listdir(parts_dir) if f != "config.json" and not f.startswith(".lock")]
+        if work:  # parts or learner states of the other config: never mixed, never silently deleted
+            raise ConfigError(f"{cfg_path}: an unfinished collection with a different config is there; "
+                              f"remove {parts_dir} to start over")
+        # nothing was made under the old config (it failed before its first state): the new one takes over
     with atomic_open(cfg_path) as fh:
         fh.write(cfg_json)
 
