@@ -39,7 +39,27 @@ def ctx(tmp_path_factory):
     broken = d / "broken-run"
     broken.mkdir()
     (broken / "config.json").write_text('{"family": "point-robot", "hidden": "big"}')
-    return {"d": str(d), "data": data, "run": run}
+    import shutil
+
+    import numpy as np
+
+    from tcmrl.evaluation import evaluate_run
+
+    done = str(d / "done")
+    shutil.copytree(run, done)
+    evaluate_run(done, splits=("test", "train"))
+    for name, damage in (("res-trunc", lambda p: open(p, "w").write('{"step": 2, "ood": {')),
+                         ("res-list", lambda p: open(p, "w").write("[]")),
+                         ("res-type", lambda p: json.dump({**json.load(open(p)), "ood": {
+                             **json.load(open(p))["ood"], "return": "good"}}, open(p + ".new", "w")))):
+        target = d / name
+        shutil.copytree(done, target)
+        damage(str(target / "eval" / "results.json"))
+        if (target / "eval" / "results.json.new").exists():
+            os.replace(target / "eval" / "results.json.new", target / "eval" / "results.json")
+    shutil.copytree(done, d / "npz-object")
+    np.savez(d / "npz-object" / "eval" / "contexts.npz", offline_contexts=np.array([{"a": 1}], dtype=object))
+    return {"d": str(d), "data": data, "run": run, "done": done}
 
 
 TRAIN = ["train", "--family", "point-robot", "--data", "{data}", "--out", "{d}/t", "--quiet", "--preset", "tiny"]
@@ -87,6 +107,11 @@ CASES = [  # (argv, a piece of the one-line message)
     (["report", "{d}", "--out", "{d}/rep"], "not a run directory"),
     (["report", "{run}", "--out", "{d}/rep"], "not evaluated yet"),
     (["plot", "{run}", "--out", "{d}/p.png"], "none of the runs logged"),
+    (["report", "{d}/res-trunc", "--out", "{d}/rep"], "cannot read the results file"),
+    (["report", "{d}/res-list", "--out", "{d}/rep"], "must hold a JSON object"),
+    (["report", "{d}/res-type", "--out", "{d}/rep"], "field 'ood.return' must be a finite number"),
+    (["report", "{d}/npz-object", "--out", "{d}/rep"], "cannot read the contexts file"),
+    (["collect", "--family", "point-robot", "--set", "seed=-1", "--out", "{d}/c"], "'seed' must be in [0"),
     (["sweep", "{d}/grid-seeds.json"], "'seeds' must be a non-empty list"),
     (["sweep", "{d}/grid-out.json"], "'out' must be a directory path"),
     (["sweep", "{d}/grid-method.json"], "unknown method 'nope'"),

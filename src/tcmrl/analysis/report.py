@@ -74,6 +74,50 @@ def swept_values(cfg) -> dict:
             for k in cls.swept_fields}
 
 
+def _read_json(path: str, what: str) -> dict:
+    try:
+        with open(path) as fh:
+            obj = json.load(fh)
+    except (OSError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
+        raise ConfigError(f"{path}: cannot read the {what} file ({type(e).__name__}: {e})") from None
+    if not isinstance(obj, dict):
+        raise ConfigError(f"{path}: the {what} file must hold a JSON object")
+    return obj
+
+
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
+
+
+def _check_results(res: dict, path: str) -> None:
+    """The fields of ``eval/results.json`` the report reads, with their types (a damaged file is one error)."""
+    if not _number(res.get("step")):
+        raise ConfigError(f"{path}: field 'step' must be a number")
+    for tag in ("ood", "id"):
+        part = res.get(tag)
+        if not isinstance(part, dict):
+            raise ConfigError(f"{path}: field '{tag}' must be an object (was the run evaluated on both splits?)")
+        for k in ("return", "random_policy_return", "test_time_s"):
+            if not _number(part.get(k)):
+                raise ConfigError(f"{path}: field '{tag}.{k}' must be a finite number")
+        if "offline_context_return" in part and not _number(part["offline_context_return"]):
+            raise ConfigError(f"{path}: field '{tag}.offline_context_return' must be a finite number")
+        curve = part.get("adaptation_curve")
+        if not isinstance(curve, list) or not curve or not all(_number(x) for x in curve):
+            raise ConfigError(f"{path}: field '{tag}.adaptation_curve' must be a list of numbers")
+
+
+def load_contexts(run: dict) -> dict:
+    """``eval/contexts.npz`` of a run as plain arrays (object arrays are refused, never unpickled)."""
+    path = os.path.join(run["path"], "eval", "contexts.npz")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError) as e:
+        raise ConfigError(f"{path}: cannot read the contexts file ({type(e).__name__}: "
+                          f"{str(e).splitlines()[0] if str(e) else ''})") from None
+
+
 def load_runs(paths: list[str]) -> list[dict]:
     runs = []
     for p in paths:
@@ -82,15 +126,13 @@ def load_runs(paths: list[str]) -> list[dict]:
             raise ConfigError(f"{p}: not a run directory (no config.json)")
         if not os.path.exists(res_path):
             raise ConfigError(f"{p}: not evaluated yet (no eval/results.json): run `tcmrl evaluate {p}`")
-        with open(cfg_path) as fh:
-            raw = json.load(fh)
+        raw = _read_json(cfg_path, "config")
         cfg = config_from_dict(raw, cfg_path)
-        with open(res_path) as fh:
-            res = json.load(fh)
+        res = _read_json(res_path, "results")
+        _check_results(res, res_path)
         summ = {}
         if os.path.exists(os.path.join(p, "train_summary.json")):
-            with open(os.path.join(p, "train_summary.json")) as fh:
-                summ = json.load(fh)
+            summ = _read_json(os.path.join(p, "train_summary.json"), "train summary")
         swept = swept_values(cfg)
         runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "variant": cfg.variant,
                      "swept": {k: v for k, (v, _) in swept.items()},
@@ -303,7 +345,7 @@ def table1_contexts_section(ctx: ReportContext) -> list[str]:
     for (family, method), rs in sorted(main.items()):
         ms = []
         for r in rs:
-            z = np.load(os.path.join(r["path"], "eval", "contexts.npz"), allow_pickle=False)
+            z = load_contexts(r)
             c, ids = z["offline_contexts"], z["offline_task_ids"]
             ms.append(context_metrics(c.reshape(-1, c.shape[-1]), np.repeat(ids, c.shape[1])))
         avg = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
@@ -332,7 +374,7 @@ def online_contexts_section(ctx: ReportContext) -> list[str]:
     for (family, method, variant), rs in sorted(groups.items()):
         accs, rels = [], []
         for r in rs:
-            z = np.load(os.path.join(r["path"], "eval", "contexts.npz"), allow_pickle=False)
+            z = load_contexts(r)
             o = online_context_identification(z["ood_episode_contexts"], z["ood_task_ids"], z["offline_contexts"],
                                               z["offline_task_ids"])
             accs.append(o["accuracy"])
@@ -439,7 +481,7 @@ def figures_section(ctx: ReportContext) -> list[str]:
         md.append(f"![adaptation]({os.path.basename(p)})")
     if ctx.tsne:
         for (family, method), rs in sorted(main.items()):
-            z = np.load(os.path.join(rs[0]["path"], "eval", "contexts.npz"), allow_pickle=False)
+            z = load_contexts(rs[0])
             c, ids, test = z["offline_contexts"], z["offline_task_ids"], z["offline_is_test"]
             # 10 training and 10 test tasks, as the paper's Figure 5
             rng = np.random.default_rng(0)

@@ -85,6 +85,9 @@ class CollectConfig:
             raise ConfigError("collect config: 'n_traj' and 'batch_size' must be >= 1")
         if self.rollout_envs < 0 or self.tasks_per_chunk < 0:
             raise ConfigError("collect config: 'rollout_envs' and 'tasks_per_chunk' must be >= 0")
+        for k in ("seed", "family_seed"):  # the same rule as every command's --seed
+            if not 0 <= getattr(self, k) < 2**31:
+                raise ConfigError(f"collect config field '{k}' must be in [0, 2^31), got {getattr(self, k)}")
 
 
 _POINT_PAPER = dict(mode="per-task", total_steps=5000, random_steps=2000, update_after=1000,
