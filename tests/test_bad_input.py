@@ -33,6 +33,10 @@ def ctx(tmp_path_factory):
                                                     "methods": ["nope"], "seeds": [0]}))
     (d / "grid-over.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
                                                   "methods": ["focal"], "seeds": [0], "overrides": {"data": "x"}}))
+    (d / "grid-type.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
+                                                  "methods": ["focal"], "seeds": [0], "overrides": {"hidden": "abc"}}))
+    (d / "grid-axis.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
+                                                  "methods": ["tcmrl"], "seeds": [0], "axes": {"K": [16, 2.5]}}))
     (d / "junk.h5").write_bytes(os.urandom(4096))
     trunc = d / "trunc.h5"
     trunc.write_bytes(open(data, "rb").read()[:5000])
@@ -117,6 +121,13 @@ CASES = [  # (argv, a piece of the one-line message)
     (["sweep", "{d}/grid-method.json"], "unknown method 'nope'"),
     (["sweep", "{d}/grid-over.json"], "'data' is not an override"),
     (["sweep", "{d}/notjson.json"], "cannot read the grid file"),
+    (["sweep", "{d}/grid-type.json"], "field 'hidden' must be int"),
+    (["sweep", "{d}/grid-axis.json"], "field 'K' must be int"),
+    (TRAIN + ["--set", "torch_threads=-1"], "'torch_threads' must be >= 0"),
+    (TRAIN + ["--set", "eval_every=-5"], "'eval_every' must be >= 0"),
+    (TRAIN + ["--set", "explore_steps=-7"], "'explore_steps' must be >= -1"),
+    (TRAIN + ["--set", "gamma=1.5"], "'gamma' must be in (0, 1]"),
+    (TRAIN + ["--set", "lr=0"], "'lr' must be > 0"),
     (["collect", "--family", "nope", "--out", "{d}/c"], "nope"),
     (["collect", "--family", "point-robot", "--set", "n_traj=2.5", "--out", "{d}/c"], "field 'n_traj' must be int"),
     (["collect", "--family", "point-robot", "--set", "family=x", "--out", "{d}/c"], "'family' is not an override"),

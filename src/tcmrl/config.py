@@ -299,9 +299,18 @@ def check(cfg: TrainConfig) -> None:
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
-    for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr"):
+    for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
+              "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden"):
         if getattr(cfg, k) < 0:
             raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
+    if cfg.explore_steps < -1:
+        raise ConfigError(f"config field 'explore_steps' must be >= -1 (-1: one horizon), got {cfg.explore_steps}")
+    for k in ("lr", "dual_lr"):
+        if not getattr(cfg, k) > 0:
+            raise ConfigError(f"config field '{k}' must be > 0, got {getattr(cfg, k)}")
+    for k in ("tau", "gamma"):
+        if not 0 < getattr(cfg, k) <= 1:
+            raise ConfigError(f"config field '{k}' must be in (0, 1], got {getattr(cfg, k)}")
 
 
 def read_json_fields(path: str, allowed: set[str], what: str) -> dict:

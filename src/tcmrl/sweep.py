@@ -57,10 +57,17 @@ def load_grid(path: str) -> dict:
     if not isinstance(grid["out"], str) or not grid["out"]:
         raise ConfigError(f"{path}: grid field 'out' must be a directory path")
     grid.setdefault("data", {})
+    from tcmrl.config import TrainConfig, split_fields
     from tcmrl.methods import get_method
 
-    for m in grid["methods"]:
-        get_method(m)  # an unknown method is refused before anything runs
+    for m in grid["methods"]:  # unknown methods and wrongly typed overrides are refused before anything runs
+        cls = get_method(m)
+        split_fields(cls, grid["overrides"], f"{path}: grid field 'overrides'", lenient=True)
+        known = cls.field_names() | set(TrainConfig.__dataclass_fields__)
+        for k, values in grid["axes"].items():
+            if k in known:
+                for v in values:
+                    split_fields(cls, {k: v}, f"{path}: grid field 'axes'")
     return grid
 
 
