@@ -313,8 +313,9 @@ def check(cfg: TrainConfig) -> None:
             raise ConfigError(f"config field '{k}' must be in (0, 1], got {getattr(cfg, k)}")
 
 
-def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
-    """A JSON object from ``path`` whose keys must all be in ``allowed`` (one clear error otherwise)."""
+def read_json_object(path: str, what: str) -> dict:
+    """The JSON object in ``path``, or one ConfigError naming the file (unreadable, not JSON, not UTF-8,
+    not an object)."""
     try:
         with open(path) as fh:
             raw = json.load(fh)
@@ -322,6 +323,12 @@ def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
         raise ConfigError(f"{path}: cannot read the {what} file ({type(e).__name__}: {e})") from None
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: the {what} file must hold a JSON object")
+    return raw
+
+
+def read_json_fields(path: str, allowed: set[str], what: str) -> dict:
+    """A JSON object from ``path`` whose keys must all be in ``allowed`` (one clear error otherwise)."""
+    raw = read_json_object(path, what)
     bad = sorted(set(raw) - allowed)
     if bad:
         raise ConfigError(f"{path}: unknown {what} field(s) {bad}")
@@ -374,7 +381,8 @@ def config_from_dict(raw: dict, where: str) -> TrainConfig:
 
 
 def load_config(path: str) -> TrainConfig:
-    """The TrainConfig of a saved ``config.json`` (also the flat ones of sessions 1-4)."""
+    """The TrainConfig of a saved ``config.json`` (also the flat ones of sessions 1-4); the JSON shape is
+    checked by ``config_from_dict``, which also serves configs given as dicts."""
     try:
         with open(path) as fh:
             raw = json.load(fh)

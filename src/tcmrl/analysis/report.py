@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
-from tcmrl.config import config_from_dict, make_train_config
+from tcmrl.config import config_from_dict, make_train_config, read_json_object
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import atomic_open
@@ -74,17 +74,6 @@ def swept_values(cfg) -> dict:
             for k in cls.swept_fields}
 
 
-def _read_json(path: str, what: str) -> dict:
-    try:
-        with open(path) as fh:
-            obj = json.load(fh)
-    except (OSError, ValueError) as e:  # ValueError: bad JSON or not UTF-8
-        raise ConfigError(f"{path}: cannot read the {what} file ({type(e).__name__}: {e})") from None
-    if not isinstance(obj, dict):
-        raise ConfigError(f"{path}: the {what} file must hold a JSON object")
-    return obj
-
-
 def _number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
 
@@ -126,13 +115,13 @@ def load_runs(paths: list[str]) -> list[dict]:
             raise ConfigError(f"{p}: not a run directory (no config.json)")
         if not os.path.exists(res_path):
             raise ConfigError(f"{p}: not evaluated yet (no eval/results.json): run `tcmrl evaluate {p}`")
-        raw = _read_json(cfg_path, "config")
+        raw = read_json_object(cfg_path, "config")
         cfg = config_from_dict(raw, cfg_path)
-        res = _read_json(res_path, "results")
+        res = read_json_object(res_path, "results")
         _check_results(res, res_path)
         summ = {}
         if os.path.exists(os.path.join(p, "train_summary.json")):
-            summ = _read_json(os.path.join(p, "train_summary.json"), "train summary")
+            summ = read_json_object(os.path.join(p, "train_summary.json"), "train summary")
         swept = swept_values(cfg)
         runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "variant": cfg.variant,
                      "swept": {k: v for k, (v, _) in swept.items()},
