@@ -121,8 +121,9 @@ def test_sweep_axes_a_failing_trial_and_a_conflicting_directory(tiny_sweep, caps
                 overrides={**base["overrides"], "ctx_concat": 1})
     path = out / "axes.json"
     path.write_text(json.dumps(grid))
-    assert main(["sweep", str(path), "--workers", "1"]) == 1
+    assert main(["sweep", str(path), "--workers", "1", "--status-every", "0.5"]) == 1
     cap = capsys.readouterr()
+    assert "sweep: 2/3 done, 0 running, 0 queued, 1 failed" in cap.out  # the monitor's last line
     trial = out / "runs-axes" / "point-robot"
     assert f"FAILED {trial / 'tcmrl-full-K64' / 'seed0'}" in cap.err and "exceeds" in cap.err
     assert (trial / "tcmrl-full-K64" / "seed0" / "error.log").exists()
@@ -135,6 +136,37 @@ def test_sweep_axes_a_failing_trial_and_a_conflicting_directory(tiny_sweep, caps
                                     overrides={**base["overrides"], "lr": 1e-3})))
     assert main(["sweep", str(path), "--workers", "1"]) == 1
     assert "holds a run with lr=0.0003, the grid asks lr=0.001" in capsys.readouterr().err
+
+
+def test_sweep_monitor_states_and_table(tmp_path):
+    from rich.console import Console
+
+    from tcmrl.sweep import SweepMonitor, trials
+
+    grid = {"out": str(tmp_path), "families": ["point-robot"], "methods": ["focal"], "variants": ["full"],
+            "seeds": [0, 1, 2, 3], "steps": 100, "data": {}, "overrides": {}}
+    ts = trials(grid)
+    os.makedirs(ts[3]["run"])  # an earlier sweep's trial, untouched since: queued, with its steps shown
+    with open(os.path.join(ts[3]["run"], "metrics.jsonl"), "w") as fh:
+        fh.write(json.dumps({"step": 40, "loss_q": 2.5}) + "\n")
+    old = os.path.getmtime(os.path.join(ts[3]["run"], "metrics.jsonl")) - 100
+    os.utime(os.path.join(ts[3]["run"], "metrics.jsonl"), (old, old))
+    mon = SweepMonitor(ts, every=0)
+    os.makedirs(ts[2]["run"])
+    with open(os.path.join(ts[2]["run"], "metrics.jsonl"), "w") as fh:
+        for step, extra in ((10, {}), (20, {"eval/return_ood": -7.5}), (30, {})):
+            fh.write(json.dumps({"step": step, "loss_q": 1.0, **extra}) + "\n")
+    mon.finished({"run": ts[0]["run"], "ok": True})
+    mon.finished({"run": ts[1]["run"], "ok": False, "error": "ValueError: boom", "log": None})
+    rows = mon.rows()
+    assert [r["state"] for r in rows] == ["done", "failed", "running", "queued"]
+    assert rows[2]["step"] == 30 and rows[2]["metric"] == "return_ood -7.50" and rows[3]["step"] == 40
+    line = mon.line()
+    assert "1/4 done, 1 running, 1 queued, 1 failed" in line and "step 30/100 return_ood -7.50" in line
+    con = Console(record=True, width=200)
+    con.print(mon.table())
+    text = con.export_text()
+    assert "ValueError: boom" in text and "30/100" in text and "queued" in text
 
 
 def test_landscape(tiny_sweep):

@@ -138,9 +138,16 @@ CASES = [  # (argv, a piece of the one-line message)
     (["data", "export-minari", "{data}", "--out", "{d}/m", "--task", "100"], "--task 100"),
     (["envs", "--family", "nope"], "nope"),
     (["envs", "--seconds", "0"], "--seconds: must be a positive number"),
+    (TRAIN + ["--device", "gpu"], "--device: must be auto, cpu, cuda or cuda:N"),
+    (TRAIN + ["--set", "device=tpu"], "field 'device' must be auto, cpu, cuda or cuda:N"),
+    (["evaluate", "{run}", "--device", "cuda:x"], "--device: must be auto, cpu, cuda or cuda:N"),
+    (["bench", "train", "--device", "mps"], "--device: must be auto, cpu, cuda or cuda:N"),
     (["bench", "overhead", "--rounds", "0"], "--rounds: must be in [1"),
     (["quickstart", "--out", "{d}/afile"], "afile"),
 ]
+if not __import__("torch").cuda.is_available():  # asking for a GPU where there is none
+    CASES += [(TRAIN + ["--device", "cuda"], "no CUDA device"), (["evaluate", "{run}", "--device", "cuda:0"],
+                                                                  "no CUDA device")]
 
 
 @pytest.mark.parametrize("argv,message", CASES, ids=[" ".join(a)[:60] for a, _ in CASES])

@@ -35,7 +35,8 @@ def _cfg(data, method, **kw):
 
 def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     """TCMRL's and FOCAL's logs of three steps equal, bit for bit, those of the code before the refactor
-    (tests/golden/make_method_losses.py, run at the commit before it)."""
+    (tests/golden/make_method_losses.py, run at the commit before it); the context-spread diagnostics to
+    rounding (session 6 computes them without a device sync)."""
     sys.path.insert(0, str(ROOT / "tests" / "golden"))
     from make_method_losses import CASES, logs_of
 
@@ -45,6 +46,9 @@ def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
         for step, (g, w) in enumerate(zip(got, want[f"{method}-brac{int(brac)}"])):
             assert set(g) == set(w), (method, brac)
             for k, v in w.items():
+                if k.startswith("ctx_dist_"):  # diagnostics, now a masked sum (no device sync): same to rounding
+                    assert float(g[k]) == pytest.approx(float.fromhex(v), rel=1e-5), (method, brac, step, k)
+                    continue
                 assert float(g[k]).hex() == v, (method, brac, step, k, g[k], float.fromhex(v))
 
 

@@ -284,3 +284,55 @@ def test_progress_off_a_terminal_is_plain_lines(capsys):
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and "train x: 4/10 step" in lines[0] and "10/10 step" in lines[-1]
     assert "loss=1.5" in lines[1] and "\r" not in "".join(lines)
+
+
+def _tb_scalars(tb_dir: str) -> dict[str, list]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(tb_dir, size_guidance={"scalars": 0, "tensors": 0})
+    acc.Reload()
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+
+
+def test_tensorboard_holds_grouped_curves_and_the_final_meta_test(data_file, tmp_path):
+    from tcmrl.evaluation import evaluate_run
+
+    run = str(tmp_path / "r")
+    Trainer(_cfg(data_file, steps=20, log_every=10, checkpoint_every=10), run).fit(progress=False)
+    res = evaluate_run(run, splits=("test", "train"))
+    tags = _tb_scalars(os.path.join(run, "tb"))
+    assert {"losses/loss_q", "losses/L_Cm", "charts/ctx_dist_inter", "charts/steps_per_s"} <= set(tags)
+    assert [s for s, _ in tags["losses/loss_q"]] == [10, 20]
+    (step, value), = tags["eval/final_return_ood"]
+    assert step == 20 and value == pytest.approx(res["ood"]["return"], rel=1e-6)
+    assert tags["eval/final_return_id"][0][1] == pytest.approx(res["id"]["return"], rel=1e-6)
+    assert tags["eval/random_policy_return_ood"][0][1] == pytest.approx(res["ood"]["random_policy_return"], rel=1e-6)
+
+
+def test_weights_and_biases_logger_offline_resumes_into_one_run(data_file, tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    from tcmrl.evaluation import evaluate_run
+
+    run = str(tmp_path / "r")
+    cfg = lambda steps: _cfg(data_file, steps=steps, log_every=10, checkpoint_every=10,  # noqa: E731
+                             wandb_project="tcmrl-test")
+    Trainer(cfg(10), run).fit(progress=False)
+    run_id = open(os.path.join(run, "wandb_id")).read().strip()
+    Trainer(cfg(20), run, resume=True).fit(progress=False)
+    evaluate_run(run, splits=("test",))
+    assert open(os.path.join(run, "wandb_id")).read().strip() == run_id  # the resumed run logs into the same one
+    offline = [d for d in os.listdir(os.path.join(run, "wandb")) if d.startswith("offline-run-")]
+    assert offline and all(d.endswith(run_id) for d in offline)
+    assert all(any(f.endswith(".wandb") and os.path.getsize(os.path.join(run, "wandb", d, f)) > 0
+                   for f in os.listdir(os.path.join(run, "wandb", d))) for d in offline)
+
+
+def test_weights_and_biases_without_the_package_is_one_clear_error(data_file, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
+    with pytest.raises(ConfigError, match=r"pip install 'tcmrl\[wandb\]'"):
+        Trainer(_cfg(data_file, steps=10, log_every=10, checkpoint_every=10, wandb_project="p"),
+                str(tmp_path / "r")).fit(progress=False)

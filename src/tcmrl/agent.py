@@ -17,6 +17,7 @@ import torch
 
 from tcmrl.config import TrainConfig, load_config
 from tcmrl.context import infer
+from tcmrl.device import make_generator, resolve_device
 from tcmrl.errors import ConfigError
 from tcmrl.methods import ContextMethod, get_method
 from tcmrl.nets import ContextEncoder
@@ -33,25 +34,28 @@ class Agent:
     encoder: ContextEncoder
     method: ContextMethod
     ac: ActorCritic
+    device: torch.device = torch.device("cpu")
 
     @classmethod
-    def build(cls, cfg: TrainConfig, obs_dim: int, act_dim: int) -> Agent:
-        with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only
+    def build(cls, cfg: TrainConfig, obs_dim: int, act_dim: int, device=None) -> Agent:
+        """``device``: a torch.device or name (default: ``cfg.device``, resolved by ``tcmrl.device``)."""
+        dev = resolve_device(cfg.device) if device is None else resolve_device(str(device), "--device")
+        with torch.random.fork_rng(devices=[]):  # initial weights depend on the seed only (made on the CPU)
             torch.manual_seed(cfg.seed)
             encoder = ContextEncoder.from_config(cfg, obs_dim, act_dim)
             ac = ActorCritic(obs_dim, act_dim, cfg.latent, cfg.hidden, cfg.n_hidden, cfg.alpha_init)
             method = get_method(cfg.method)(cfg, obs_dim, act_dim)
-        return cls(cfg, encoder, method, ac)
+        return cls(cfg, encoder.to(dev), method.to(dev), ac.to(dev), dev)
 
     @classmethod
-    def load(cls, run_dir: str) -> Agent:
-        """The agent of ``run_dir`` at its last checkpoint."""
+    def load(cls, run_dir: str, device=None) -> Agent:
+        """The agent of ``run_dir`` at its last checkpoint, on ``device`` (default: the run's ``device``)."""
         from tcmrl.envs import get_family
 
         cfg = load_config(os.path.join(run_dir, "config.json"))
         fam = get_family(cfg.family, **read_split(run_dir, cfg))
-        agent = cls.build(cfg, fam.obs_dim, fam.act_dim)
-        st = read_checkpoint(run_dir)
+        agent = cls.build(cfg, fam.obs_dim, fam.act_dim, device)
+        st = read_checkpoint(run_dir, agent.device)
         try:
             agent.load_state(st)
         except Exception as e:
@@ -77,18 +81,27 @@ class Agent:
         """The context of offline transitions (``tcmrl.context.infer``), without encoder noise."""
         return infer(self.encoder, self.method, fields, mask, dims)[1]
 
+    def tensor(self, x, dtype=torch.float32) -> torch.Tensor:
+        """``x`` (array-like) as a tensor on the agent's device."""
+        return torch.as_tensor(np.asarray(x), dtype=dtype, device=self.device)
+
     @torch.no_grad()
     def act(self, obs, c: torch.Tensor, deterministic: bool = False, generator=None) -> torch.Tensor:
-        return self.ac.act(torch.cat([torch.as_tensor(obs), c], -1), deterministic, generator)
+        """Actions on the agent's device for observations ``obs`` (array-like, (n, obs_dim)) and contexts ``c``."""
+        return self.ac.act(torch.cat([self.tensor(obs), c], -1), deterministic, generator)
+
+    def act_numpy(self, obs, c: torch.Tensor, deterministic: bool = False, generator=None) -> np.ndarray:
+        return self.act(obs, c, deterministic, generator).cpu().numpy()
 
 
-def read_checkpoint(run_dir: str) -> dict:
+def read_checkpoint(run_dir: str, device=None) -> dict:
+    """The run's checkpoint (weights only), its tensors on ``device`` (default: as saved)."""
     from tcmrl.files import load_weights
 
     path = os.path.join(run_dir, CHECKPOINT)
     if not os.path.exists(path):
         raise ConfigError(f"{run_dir}: no {CHECKPOINT} (not trained yet?)")
-    return load_weights(path)
+    return load_weights(path, map_location=device)
 
 
 def write_run_info(run_dir: str, data_path: str, resumed: bool) -> None:
@@ -169,11 +182,11 @@ class MetaPolicy:
 
         self.agent = agent
         self._running_cls = RunningContext
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = make_generator(agent.device, seed)
         self.running = None
 
     def reset(self, n: int, capacity: int = 1024) -> None:
-        self.running = self._running_cls(self.agent.method, n, capacity, self.agent.latent)
+        self.running = self._running_cls(self.agent.method, n, capacity, self.agent.latent, self.agent.device)
 
     def _need(self):
         if self.running is None:
@@ -190,19 +203,19 @@ class MetaPolicy:
     def act(self, obs, deterministic: bool = False, context: torch.Tensor | None = None):
         """Actions (n, act_dim) as a numpy array; ``context`` overrides the running one (e.g. held fixed)."""
         c = self.context() if context is None else context
-        return self.agent.act(obs, c, deterministic, self.generator).numpy()
+        return self.agent.act_numpy(obs, c, deterministic, self.generator)
 
     @torch.no_grad()
     def observe(self, obs, action, reward, next_obs, valid=None) -> None:
         from tcmrl.context import encode
 
-        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float32))  # noqa: E731
+        t = self.agent.tensor
         fields = {"obs": t(obs), "act": t(action), "ctx_rew": t(reward).reshape(-1, 1), "next_obs": t(next_obs)}
         n = fields["obs"].shape[0]
-        v = torch.ones(n, dtype=torch.bool) if valid is None else torch.as_tensor(np.asarray(valid, bool))
+        v = torch.ones(n, dtype=torch.bool, device=self.agent.device) if valid is None else t(valid, torch.bool)
         self._need().add(encode(self.agent.encoder, fields), v)
 
 
-def load_run(run_dir: str, seed: int = 0) -> MetaPolicy:
+def load_run(run_dir: str, seed: int = 0, device=None) -> MetaPolicy:
     """The meta-policy of a trained run (``Agent.load``): ``reset(n)``, ``act``, ``observe``."""
-    return MetaPolicy(Agent.load(run_dir), seed)
+    return MetaPolicy(Agent.load(run_dir, device), seed)

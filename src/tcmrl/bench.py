@@ -42,18 +42,27 @@ def bench_data(family: str, data: str | None) -> str:
     return collect(family, "quick", out_dir=os.path.join(CACHE, key.hexdigest()[:12]), progress=False)
 
 
-def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5, shape: tuple | None = None) -> float:
+def synchronize(device) -> None:
+    """Wait for the device's queued work (CUDA runs asynchronously: a timer must not stop before it)."""
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def sgemm_peak(threads: int, n: int = 2048, reps: int = 5, trials: int = 5, shape: tuple | None = None,
+               device: str = "cpu") -> float:
     """Best of ``trials`` timings of ``reps`` float32 matmuls: n x n by default (the machine's practical
-    peak), or ``shape`` = (m, k, n) for one layer's (m, k) @ (k, n)."""
+    peak), or ``shape`` = (m, k, n) for one layer's (m, k) @ (k, n); on ``device``."""
     torch.set_num_threads(threads)
     m, k, n = shape or (n, n, n)
-    a, b = torch.randn(m, k), torch.randn(k, n)
+    a, b = torch.randn(m, k, device=device), torch.randn(k, n, device=device)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(trials):
+        synchronize(device)
         t = time.perf_counter()
         for _ in range(reps):
             torch.mm(a, b)
+        synchronize(device)
         best = min(best, time.perf_counter() - t)
     return 2 * m * k * n * reps / best
 
@@ -77,29 +86,36 @@ def _worker(spec: dict) -> dict:
     # tenants), so one peak per run misstates the share. None is taken here before the steps: the 2048^2
     # buffers would stay in this process's heap and add ~30 MB to the training's peak RSS (measured).
     cfg = make_train_config(spec["family"], spec["method"], preset=spec.get("preset", ""), data=spec["data"],
-                            eval_every=0, **spec.get("overrides", {}))
+                            eval_every=0, device=spec.get("device", "cpu"), **spec.get("overrides", {}))
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d)
+        dev = tr.device
         for _ in range(spec["warmup"]):
-            tr.train_step()
+            tr.train_step(sync=False)
         n = spec["steps"]
+        synchronize(dev)
         t = time.perf_counter()
         for _ in range(n):
-            tr.train_step()
+            tr.train_step(sync=False)  # as Trainer.fit steps: logs stay on the device
+        synchronize(dev)
         dt = time.perf_counter() - t
         # peak RSS of the training itself, read before the FLOP counter (which keeps its own records) runs
         rss = peak_rss_gib()
-        peak = sgemm_peak(spec["threads"])
+        gpu = torch.cuda.max_memory_allocated(dev) / 2 ** 30 if dev.type == "cuda" else None
+        peak = sgemm_peak(spec["threads"], device=dev)
         with FlopCounterMode(display=False) as fc:
             tr.train_step()
         flops = fc.get_total_flops()
     out = {"steps_per_s": n / dt, "flops_per_step": flops, "achieved_flops": flops * n / dt, "peak_rss_gib": rss,
-           "sgemm_peak_flops": peak}
+           "sgemm_peak_flops": peak, "device": str(dev)}
+    if gpu is not None:
+        out["peak_gpu_memory_gib"] = gpu
+        out["gpu"] = torch.cuda.get_device_name(dev)
     if cfg.matmul_precision != "ieee":  # the peak of the matmuls as this config runs them, too
         from tcmrl.nets import matmul_precision
 
         with matmul_precision(cfg.matmul_precision):
-            out["gemm_peak_flops_at_precision"] = sgemm_peak(spec["threads"])
+            out["gemm_peak_flops_at_precision"] = sgemm_peak(spec["threads"], device=dev)
     return out
 
 
@@ -121,14 +137,19 @@ BENCH_CONFIGS = {
 }
 
 
-def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: dict | None = None) -> dict:
-    res = {"threads": threads, "sgemm_peak_flops": sgemm_peak(threads),
-           "layer_sgemm_flops": sgemm_peak(threads, reps=20, shape=LAYER_SHAPE), "configs": {}}
+def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: dict | None = None,
+                device: str = "auto") -> dict:
+    """``device``: where the steps run (``tcmrl.device``); the sgemm peaks are measured there too."""
+    from tcmrl.device import resolve_device
+
+    dev = str(resolve_device(device, "--device"))
+    res = {"threads": threads, "device": dev, "sgemm_peak_flops": sgemm_peak(threads, device=dev),
+           "layer_sgemm_flops": sgemm_peak(threads, reps=20, shape=LAYER_SHAPE, device=dev), "configs": {}}
     for name in names:
         family, method, preset, overrides = BENCH_CONFIGS[name]
         spec = {"family": family, "method": method, "preset": preset, "overrides": overrides, "threads": threads,
-                "steps": steps, "warmup": warmup, "data": bench_data(family, (data or {}).get(family))}
-        before = sgemm_peak(threads)
+                "steps": steps, "warmup": warmup, "data": bench_data(family, (data or {}).get(family)), "device": dev}
+        before = sgemm_peak(threads, device=dev)
         out = subprocess.run([sys.executable, "-m", "tcmrl.bench", "_worker", json.dumps(spec)], check=True,
                              capture_output=True, text=True, env={**os.environ, "OMP_NUM_THREADS": str(threads)})
         r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -139,7 +160,7 @@ def bench_train(names: list[str], threads: int, steps: int, warmup: int, data: d
 
 
 def alternating_step_times(family: str, trainers: dict[str, tuple[str, dict]], steps: int, rounds: int,
-                           data: str | None = None) -> dict[str, float]:
+                           data: str | None = None, device: str = "cpu") -> dict[str, float]:
     """Seconds per step of each named (method, config overrides), all trainers in one process and timed
     in alternating blocks of ``steps`` steps, so that drift of the machine's speed hits all alike; the
     fastest block of each."""
@@ -151,28 +172,34 @@ def alternating_step_times(family: str, trainers: dict[str, tuple[str, dict]], s
     path = bench_data(family, data)
     best: dict[str, float] = {}
     with tempfile.TemporaryDirectory() as d:
-        trs = {name: Trainer(make_train_config(family, m, data=path, eval_every=0, **over), os.path.join(d, str(i)))
+        trs = {name: Trainer(make_train_config(family, m, data=path, eval_every=0, device=device, **over),
+                             os.path.join(d, str(i)))
                for i, (name, (m, over)) in enumerate(trainers.items())}
         for tr in trs.values():
             for _ in range(3):
-                tr.train_step()
+                tr.train_step(sync=False)
         for _ in range(rounds):
             for name, tr in trs.items():
+                synchronize(tr.device)
                 t = time.perf_counter()
                 for _ in range(steps):
-                    tr.train_step()
+                    tr.train_step(sync=False)
+                synchronize(tr.device)
                 best[name] = min(best.get(name, float("inf")), (time.perf_counter() - t) / steps)
     return best
 
 
 def bench_overhead(family: str, threads: int, steps: int, rounds: int = 5, data: str | None = None,
-                   precision: str = "ieee") -> dict:
+                   precision: str = "ieee", device: str = "auto") -> dict:
     """The flagship's step time over the reference baseline's at the same config (``alternating_step_times``)."""
+    from tcmrl.device import resolve_device
+
     torch.set_num_threads(threads)
+    device = str(resolve_device(device, "--device"))
     over = {"matmul_precision": precision}
-    best = alternating_step_times(family, {_M: (_M, over), _R: (_R, over)}, steps, rounds, data)
+    best = alternating_step_times(family, {_M: (_M, over), _R: (_R, over)}, steps, rounds, data, device)
     return {"family": family, "threads": threads, "matmul_precision": precision, "step_s": best,
-            "methods": [_M, _R], "overhead": best[_M] / best[_R] - 1}
+            "methods": [_M, _R], "overhead": best[_M] / best[_R] - 1, "device": device}
 
 
 def format_overhead(res: dict) -> str:
@@ -182,7 +209,8 @@ def format_overhead(res: dict) -> str:
             f"{pr} {1e3 * b[r]:.1f} ms/step -> {pm} costs {100 * res['overhead']:+.1f}% over {pr}")
 
 
-def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all")) -> dict:
+def bench_eval(family: str, threads: int, data: str | None = None, splits=("test", "all"),
+               device: str = "auto") -> dict:
     import tempfile
 
     from tcmrl.config import make_train_config
@@ -190,11 +218,11 @@ def bench_eval(family: str, threads: int, data: str | None = None, splits=("test
     from tcmrl.train import Trainer
 
     torch.set_num_threads(threads)
-    cfg = make_train_config(family, _M, data=bench_data(family, data), eval_every=0)
+    cfg = make_train_config(family, _M, data=bench_data(family, data), eval_every=0, device=device)
     with tempfile.TemporaryDirectory() as d:
         tr = Trainer(cfg, d)
     fam = tr.family
-    out = {"family": family, "threads": threads, "adapt_episodes": cfg.adapt_episodes}
+    out = {"family": family, "threads": threads, "adapt_episodes": cfg.adapt_episodes, "device": str(tr.device)}
     for split in splits:
         ids = fam.test_tasks if split == "test" else list(range(fam.n_tasks))
         t = time.perf_counter()
@@ -210,14 +238,17 @@ def bench_eval(family: str, threads: int, data: str | None = None, splits=("test
 
 def format_train(res: dict) -> str:
     m, k, n = LAYER_SHAPE
-    lines = [f"torch sgemm peak ({res['threads']} threads, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s; "
+    where = res.get("device", "cpu")
+    where = f"{res['threads']} threads" if where == "cpu" else where
+    lines = [f"torch sgemm peak ({where}, 2048^3): {res['sgemm_peak_flops'] / 1e9:.1f} GFLOP/s; "
              f"one {m}x{k} @ {k}x{n} layer matmul alone: {res['layer_sgemm_flops'] / 1e9:.1f} GFLOP/s"]
     for name, r in res["configs"].items():
         at_prec = ""
         if "gemm_peak_flops_at_precision" in r:
             p = r["gemm_peak_flops_at_precision"]
             at_prec = f"; {100 * r['achieved_flops'] / p:.0f}% of the bf16-input gemm peak {p / 1e9:.0f}"
-        lines.append(f"{name:24s} {r['steps_per_s']:6.2f} steps/s  peak RSS {r['peak_rss_gib']:.2f} GiB  "
+        gpu = f"  peak GPU memory {r['peak_gpu_memory_gib']:.2f} GiB" if "peak_gpu_memory_gib" in r else ""
+        lines.append(f"{name:24s} {r['steps_per_s']:6.2f} steps/s  peak RSS {r['peak_rss_gib']:.2f} GiB{gpu}  "
                      f"{r['flops_per_step'] / 1e9:7.2f} GFLOP/step  {r['achieved_flops'] / 1e9:6.1f} GFLOP/s "
                      f"({100 * r['fraction_of_sgemm_peak']:.0f}% of the sgemm peak {r['sgemm_peak_flops'] / 1e9:.0f} "
                      f"measured around it{at_prec})")

@@ -158,7 +158,7 @@ def cmd_train(args) -> int:
                 raise TcmrlError(f"--{name} and --variant {variant}: choose one variant")
             variant = name
     items = _parse_overrides(args.set, ("family", "method", "preset", "variant", "data"), cls=False)
-    for k in ("steps", "seed"):
+    for k in ("steps", "seed", "device"):
         if getattr(args, k) is not None:
             items[k] = str(getattr(args, k))
     if args.config:  # rerun or modify a saved run: its config, then --set (and --data, --steps, --seed)
@@ -195,7 +195,7 @@ def _default_method() -> str:
 def cmd_evaluate(args) -> int:
     from tcmrl.evaluation import evaluate_run
 
-    res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data)
+    res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data, device=args.device)
     for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
         r = res[tag]
         curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
@@ -216,7 +216,7 @@ def cmd_rollout(args) -> int:
 
     if args.episodes < 1:
         raise TcmrlError(f"--episodes must be >= 1, got {args.episodes}")
-    agent = Agent.load(args.run)
+    agent = Agent.load(args.run, args.device)
     cfg = agent.cfg
     fam = get_family(cfg.family, **read_split(args.run, cfg))
     tasks = args.task if args.task else list(fam.test_tasks)
@@ -234,7 +234,7 @@ def cmd_rollout(args) -> int:
     if args.gif:
         import torch
 
-        ctx = torch.as_tensor(res["adapted_context"][:1])
+        ctx = torch.as_tensor(res["adapted_context"][:1], device=agent.device)
         n = record_gif(agent, fam, tasks[0], ctx, args.gif, seed=args.seed)
         print(f"wrote {args.gif} ({n} frames, task {tasks[0]})")
     return 0
@@ -251,13 +251,14 @@ def cmd_bench(args) -> int:
         bad = sorted(set(names) - set(bench.BENCH_CONFIGS))
         if bad:
             raise TcmrlError(f"unknown bench config(s) {bad}; choose from {sorted(bench.BENCH_CONFIGS)}")
-        res = bench.bench_train(names, threads, args.steps, args.warmup)
+        res = bench.bench_train(names, threads, args.steps, args.warmup, device=args.device)
         print(json.dumps(res, indent=1) if args.json else bench.format_train(res))
     elif args.bench_command == "overhead":
-        res = bench.bench_overhead(args.family, threads, args.steps, args.rounds, args.data, args.matmul_precision)
+        res = bench.bench_overhead(args.family, threads, args.steps, args.rounds, args.data, args.matmul_precision,
+                                   args.device)
         print(json.dumps(res, indent=1) if args.json else bench.format_overhead(res))
     else:
-        res = bench.bench_eval(args.family, threads, args.data)
+        res = bench.bench_eval(args.family, threads, args.data, device=args.device)
         print(json.dumps(res, indent=1) if args.json else bench.format_eval(res))
     return 0
 
@@ -284,7 +285,7 @@ def cmd_sweep(args) -> int:
     from tcmrl.sweep import load_grid, sweep
 
     grid = load_grid(args.grid)
-    runs = sweep(grid, backend=args.backend, workers=args.workers, say=print)
+    runs = sweep(grid, backend=args.backend, workers=args.workers, say=print, status_every=args.status_every)
     print(f"{len(runs)} trials done; report in {grid['out']}/report/report.md" if runs else "no trial finished")
     for f in runs.failures:
         print(f"FAILED {f['run']}: {f['error']} (traceback: {f['log']})", file=sys.stderr)
@@ -301,7 +302,7 @@ def cmd_quickstart(args) -> int:
 def cmd_landscape(args) -> int:
     from tcmrl.analysis.landscape import landscape
 
-    r = landscape(args.run, grid=args.grid, eps=args.eps, seed=args.seed, data=args.data)
+    r = landscape(args.run, grid=args.grid, eps=args.eps, seed=args.seed, data=args.data, device=args.device)
     print(f"{r['method']} on {r['family']}: loss at centre {r['loss_center']:.4g}; sharpness({r['eps']}) "
           f"{r['sharpness']:.4g}; ring-mean dL {r['ring_mean_dL']}; in-plane Hessian condition number "
           f"{r['hessian_condition_number']:.4g}; low-loss area {r['low_loss_area_fraction']:.3f}")
@@ -332,6 +333,27 @@ def _int_in(lo: int, hi: int | None = None):
 
 SEED = _int_in(0, 2**31 - 1)  # numpy / torch seeds; the same rule for every command
 POSITIVE, NONNEG = _int_in(1), _int_in(0)
+
+
+DEVICE_HELP = "auto | cpu | cuda | cuda:N: where the tensors live"
+
+
+def _device(text: str) -> str:
+    from tcmrl.device import DEVICE_NAME
+
+    if not DEVICE_NAME.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"must be auto, cpu, cuda or cuda:N, got {text!r}")
+    return text
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = -1.0
+    if not (x >= 0 and x < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return x
 
 
 def _positive_float(text: str) -> float:
@@ -413,6 +435,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
         t.add_argument(f"--{name}", dest=flag, action="store_true", help=f"--variant {name}")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a TrainConfig or method field")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    t.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the config's, auto)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=cmd_train)
 
@@ -421,6 +444,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=SEED, default=0)
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
+    ev.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")
     ev.set_defaults(func=cmd_evaluate)
 
     ro = sub.add_parser("rollout", help="act with a trained run in chosen tasks and print each episode's return")
@@ -430,6 +454,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ro.add_argument("--seed", type=SEED, default=0)
     ro.add_argument("--gif", help="also write one deterministic episode of the first task as an animated GIF "
                     "(MuJoCo families; off-screen GL via MUJOCO_GL, default egl)")
+    ro.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")
     ro.set_defaults(func=cmd_rollout)
 
     b = sub.add_parser("bench", help="speed/memory benchmarks (train step, meta-testing)")
@@ -439,6 +464,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     bt.add_argument("--steps", type=POSITIVE, default=20)
     bt.add_argument("--warmup", type=NONNEG, default=3)
     bt.add_argument("--threads", type=NONNEG, default=0, help="torch threads (default: all cores)")
+    bt.add_argument("--device", type=_device, default="auto", help=DEVICE_HELP + " (default auto)")
     bt.add_argument("--json", action="store_true")
     bo = bsub.add_parser("overhead", help="the flagship method's step time over the reference baseline's "
                          "(alternating blocks, one process)")
@@ -449,11 +475,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     bo.add_argument("--threads", type=NONNEG, default=0)
     bo.add_argument("--matmul-precision", default="ieee", choices=MATMUL_PRECISIONS,
                     help="both trainers' matmul_precision (default ieee)")
+    bo.add_argument("--device", type=_device, default="auto", help=DEVICE_HELP + " (default auto)")
     bo.add_argument("--json", action="store_true")
     be = bsub.add_parser("eval", help="batched meta-testing vs a per-task loop")
     be.add_argument("--family", default="point-robot")
     be.add_argument("--data", help="dataset file (default: a cached quick collection)")
     be.add_argument("--threads", type=NONNEG, default=0)
+    be.add_argument("--device", type=_device, default="auto", help=DEVICE_HELP + " (default auto)")
     be.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
@@ -473,6 +501,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     sw.add_argument("grid", help="grid file (JSON), see tcmrl.sweep")
     sw.add_argument("--backend", default="local", help="local (process pool) | ray")
     sw.add_argument("--workers", type=NONNEG, default=0, help="parallel trials (default: cores)")
+    sw.add_argument("--status-every", type=_nonneg_float, default=60.0, metavar="SECONDS",
+                    help="every trial's state (done/running/queued/failed, step, last metric): a live table on a "
+                    "terminal, else a line every SECONDS (default 60; 0 = off)")
     sw.set_defaults(func=cmd_sweep)
 
     q = sub.add_parser("quickstart", help="the whole pipeline on Point-Robot in a few minutes")
@@ -486,6 +517,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     la.add_argument("--eps", type=_positive_float, default=0.1)
     la.add_argument("--seed", type=SEED, default=0)
     la.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
+    la.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")
     la.set_defaults(func=cmd_landscape)
 
     for register in _LATER_COMMANDS:

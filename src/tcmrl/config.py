@@ -86,6 +86,10 @@ class TrainConfig:
     log_every: int = 100
     checkpoint_every: int = 2_000
     torch_threads: int = 0  # 0 = torch default
+    # where the tensors live (tcmrl.device): auto = the GPU when torch sees one. A run may resume on another
+    # device (not bit-identically then: CPU and CUDA kernels and random streams differ)
+    device: str = "auto"
+    wandb_project: str = ""  # also log to this Weights & Biases project (the ``wandb`` extra); "" = off
     matmul_precision: str = "ieee"  # "bf16": float32 matmuls on the CPU's bf16 units (opt-in, see nets.py)
     malloc_mmap_threshold_mib: int = 0  # glibc: pin the mmap threshold at this many MiB (train.pin_mmap_threshold;
     # 16: 0.02-0.04 GiB less peak RSS, speed -12% to +6% as measured, docs/results.md); 0 = glibc default
@@ -115,6 +119,10 @@ FAMILY_DEFAULTS: dict[str, dict] = {
     "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, steps=200_000),
     "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
 }
+
+# Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may
+# change them (``steps``: to train on).
+RUNTIME_FIELDS = ("steps", "device", "wandb_project")
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
 # the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).
@@ -291,6 +299,9 @@ def check(cfg: TrainConfig) -> None:
     check_method = getattr(cfg.method_config, "check", None)
     if check_method is not None:
         check_method()
+    from tcmrl.device import check_device_name
+
+    check_device_name(cfg.device)
     for k, options in CHOICES.items():
         if getattr(cfg, k) not in options:
             raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")

@@ -30,10 +30,10 @@ def infer(encoder, method, fields: dict, mask: torch.Tensor, dims, generator=Non
     return c_t, method.aggregate(c_t, mask, dims)
 
 
-def rollout_fields(traj: dict, t=None) -> dict:
+def rollout_fields(traj: dict, t=None, device=None) -> dict:
     """The encoder's inputs from a ``run_episodes`` trajectory (all steps, or step ``t``) as tensors."""
     sl = slice(None) if t is None else t
-    f = {new: torch.as_tensor(traj[old][:, sl]) for new, old in zip(FIELDS, ROLLOUT_FIELDS)}
+    f = {new: torch.as_tensor(traj[old][:, sl], device=device) for new, old in zip(FIELDS, ROLLOUT_FIELDS)}
     f["ctx_rew"] = f["ctx_rew"][..., None]
     return f
 
@@ -47,10 +47,10 @@ class RunningContext:
     whole episode, encoded once, when it ends).
     """
 
-    def __init__(self, method, n: int, capacity: int, latent: int):
+    def __init__(self, method, n: int, capacity: int, latent: int, device=None):
         self.method = method
-        self.c = torch.zeros(n, capacity, latent)
-        self.m = torch.zeros(n, capacity, dtype=torch.bool)
+        self.c = torch.zeros(n, capacity, latent, device=device)
+        self.m = torch.zeros(n, capacity, dtype=torch.bool, device=device)
         self.k = self.mark = 0
 
     def add(self, c_t: torch.Tensor, valid: torch.Tensor) -> None:

@@ -91,15 +91,15 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
                                                               "next_observations")), valid=traj["mask"][:, t - 1])
             a = policy.act(obs, deterministic=deterministic, context=fixed)
             if not final and strategy.random_explore:
-                explore = policy.count().numpy() < t_r
+                explore = policy.count().cpu().numpy() < t_r
                 a[explore] = rng.uniform(-1, 1, (int(explore.sum()), a.shape[1]))
             return a
 
         traj = run_episodes(venv, act, H, seed=int(rng.integers(2**31)))
-        c_ep = encode(agent.encoder, rollout_fields(traj))  # (n, H, z): the whole episode, once
-        m = torch.as_tensor(traj["mask"])
+        c_ep = encode(agent.encoder, rollout_fields(traj, device=agent.device))  # (n, H, z): the whole episode
+        m = torch.as_tensor(traj["mask"], device=agent.device)
         ep_context = agent.method.aggregate(c_ep, m, 1)
-        ep_contexts.append(ep_context.numpy())
+        ep_contexts.append(ep_context.cpu().numpy())
         ep_returns.append(traj["rewards"].sum(1))
         ep_lengths.append(traj["lengths"])
         if not final:  # the step-wise contexts of this episode give way to the whole episode, last step included
@@ -110,7 +110,7 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
     venv.close()
     return {"task_ids": np.array(task_ids), "episode_returns": np.stack(ep_returns, 1),
             "final_return": ep_returns[-1], "episode_contexts": np.stack(ep_contexts, 1),
-            "adapted_context": running.value().numpy(), "episode_lengths": np.stack(ep_lengths, 1)}
+            "adapted_context": running.value().cpu().numpy(), "episode_lengths": np.stack(ep_lengths, 1)}
 
 
 def _windows(data, rows, n_per_task: int, rng):
@@ -124,12 +124,12 @@ def offline_context_test(agent, fam, task_ids, data, seed: int = 0) -> dict:
     rows = np.searchsorted(data.task_ids, task_ids)
     assert np.all(data.task_ids[rows] == task_ids), "offline data lacks some of the tasks"
     rng = np.random.default_rng(seed)
-    w, mask = _windows(data, rows, 1, rng)
+    w, mask = _windows(data.to(agent.device), rows, 1, rng)
     c = agent.context(w, mask, 2)[:, 0]
     venv = fam.make_vector_env([int(i) for i in task_ids])
-    traj = run_episodes(venv, lambda o, t, tr: agent.act(o, c, True).numpy(), fam.horizon, seed=seed)
+    traj = run_episodes(venv, lambda o, t, tr: agent.act_numpy(o, c, True), fam.horizon, seed=seed)
     venv.close()
-    return {"task_ids": np.asarray(task_ids), "final_return": traj["rewards"].sum(1), "context": c.numpy()}
+    return {"task_ids": np.asarray(task_ids), "final_return": traj["rewards"].sum(1), "context": c.cpu().numpy()}
 
 
 def random_policy_return(fam, task_ids, seed: int = 0) -> np.ndarray:
@@ -143,19 +143,19 @@ def random_policy_return(fam, task_ids, seed: int = 0) -> np.ndarray:
 
 def offline_trajectory_contexts(agent, data, n_per_task: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Contexts of ``n_per_task`` random offline trajectories of every task in ``data``: (n_tasks, n, z)."""
-    w, mask = _windows(data, np.arange(data.n_tasks), n_per_task, np.random.default_rng(seed))
-    return data.task_ids, agent.context(w, mask, 2).numpy()
+    w, mask = _windows(data.to(agent.device), np.arange(data.n_tasks), n_per_task, np.random.default_rng(seed))
+    return data.task_ids, agent.context(w, mask, 2).cpu().numpy()
 
 
 def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> torch.Tensor:
     """(n_tasks, z): each task of ``data`` (TaskData) summarised by the mean context of ``n_per_task`` of its
     offline trajectories (the training-task contexts a test strategy such as IDAQ's draws from)."""
     _, c = offline_trajectory_contexts(agent, data, n_per_task, seed)
-    return torch.as_tensor(c).mean(1)
+    return agent.tensor(c).mean(1)
 
 
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
-                 n_offline_contexts: int = 10, data: str | None = None) -> dict:
+                 n_offline_contexts: int = 10, data: str | None = None, device=None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
 
     Writes ``eval/results.json`` (returns, adaptation curves, random-policy floor, timings) and
@@ -170,14 +170,15 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     from tcmrl.files import atomic_path, write_json
     from tcmrl.nets import matmul_precision
 
-    agent = Agent.load(run_dir)
+    agent = Agent.load(run_dir, device)
     cfg = agent.cfg
     fam = get_family(cfg.family, **read_split(run_dir, cfg))
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
     results = {"run": os.path.abspath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
-               "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed}
+               "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
+               "device": str(agent.device)}
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")
@@ -212,6 +213,9 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     with atomic_path(os.path.join(out_dir, "contexts.npz")) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)  # a file object: np.savez would append ".npz" to a name
     write_json(os.path.join(out_dir, "results.json"), results)
+    from tcmrl.loggers import log_final
+
+    log_final(run_dir, results, cfg.wandb_project)
     return results
 
 
@@ -233,7 +237,7 @@ def record_gif(agent, fam, task_id: int, context: torch.Tensor, path: str, seed:
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]
         for t in range(fam.horizon):
-            a = agent.act(obs[None].astype(np.float32), context, deterministic=True).numpy()[0]
+            a = agent.act_numpy(obs[None].astype(np.float32), context, deterministic=True)[0]
             obs, _, term, trunc, _ = env.step(a)
             if t % every == 0:
                 frames.append(env.render())

@@ -47,13 +47,13 @@ def write_json(path: str, obj, **kw) -> None:
         json.dump(obj, fh, **{"indent": 1, **kw})
 
 
-def load_weights(path: str, what: str = "checkpoint"):
+def load_weights(path: str, what: str = "checkpoint", map_location=None):
     """``torch.load(path, weights_only=True)``, or a one-line ConfigError: torch's own message for a
     refused pickle spans several lines and suggests the unsafe retry, which a user must not be told."""
     import torch
 
     try:
-        return torch.load(path, weights_only=True)
+        return torch.load(path, weights_only=True, map_location=map_location)
     except Exception as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         if "weights_only" in str(e) or "Unpickl" in type(e).__name__ or "pickle" in str(e).lower():

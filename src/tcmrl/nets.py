@@ -17,7 +17,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 # TrainConfig.matmul_precision (tcmrl.config.MATMUL_PRECISIONS): "ieee" = float32 matmuls in full
 # float32 (the default, exact); "bf16" = float32 tensors, but oneDNN rounds matmul inputs to bfloat16 and
 # accumulates in float32 on the CPU's bf16 units (AMX / AVX512-BF16): the CPU's analogue of TF32 on
-# GPUs, ~4x the sgemm rate here.
+# GPUs, ~4x the sgemm rate here. On a CUDA device "bf16" selects TF32 matmuls (10 mantissa bits, bf16 has 7).
 
 
 def bf16_matmul_supported() -> bool:
@@ -26,14 +26,16 @@ def bf16_matmul_supported() -> bool:
 
 @contextlib.contextmanager
 def matmul_precision(precision: str):
-    """Run the block with float32 matmuls at ``precision`` ("ieee" | "bf16"); restores the old one."""
-    knob = torch.backends.mkldnn.matmul
-    old = knob.fp32_precision
-    knob.fp32_precision = precision
+    """Run the block with float32 matmuls at ``precision`` ("ieee" | "bf16"), on the CPU and on CUDA
+    devices; restores the old settings."""
+    cpu, cuda = torch.backends.mkldnn.matmul, torch.backends.cuda.matmul
+    old = cpu.fp32_precision, cuda.fp32_precision
+    cpu.fp32_precision = precision
+    cuda.fp32_precision = "tf32" if precision == "bf16" else "ieee"
     try:
         yield
     finally:
-        knob.fp32_precision = old
+        cpu.fp32_precision, cuda.fp32_precision = old
 
 
 class MLP(nn.Sequential):
@@ -148,5 +150,5 @@ class ContextEncoder(nn.Module):
     def forward(self, obs, act, rew, next_obs, generator: torch.Generator | None = None) -> torch.Tensor:
         c = self.net(torch.cat([obs, act, rew, next_obs], -1))
         if self.noise == "learned_var" and generator is not None:
-            c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator)
+            c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator, device=c.device)
         return torch.tanh(c) if self.out == "tanh" else c

@@ -13,7 +13,9 @@ axis): finished trials (evaluated at the requested steps) are skipped, interrupt
 checkpoint with the config they started with. A trial directory whose saved config disagrees with a
 field the grid sets (an override or an axis) is not reused: that trial fails, naming the field. One
 failing trial does not stop the others: each failure is written to ``<trial>/error.log`` and listed
-at the end (``tcmrl sweep`` then exits with status 1). Backends: ``local`` (a process pool sized to
+at the end (``tcmrl sweep`` then exits with status 1). While it runs, a status of every trial (done /
+running / queued / failed, its step and last metric) is shown: a live table on a terminal, a plain line
+every ``status_every`` seconds elsewhere (``SweepMonitor``). Backends: ``local`` (a process pool sized to
 the cores, one torch thread per worker) and ``ray`` (Ray tasks, one CPU per trial; the same
 directory layout, so ``report`` reads both; a cluster needs a file system shared by every node for
 OUT and the data).
@@ -22,7 +24,11 @@ OUT and the data).
 from __future__ import annotations
 
 import itertools
+import json
 import os
+import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 
 from tcmrl.errors import ConfigError
@@ -121,8 +127,12 @@ def _check_saved_config(run: str, cfg, requested: dict) -> None:
     path = os.path.join(run, "config.json")
     if not os.path.exists(path):
         return
+    from tcmrl.config import RUNTIME_FIELDS
+
     saved = load_config(path)
     for k in requested:
+        if k in RUNTIME_FIELDS:
+            continue
         mine = getattr(cfg.method_config, k) if hasattr(cfg.method_config, k) else getattr(cfg, k)
         theirs = getattr(saved.method_config, k, None) if hasattr(cfg.method_config, k) else getattr(saved, k)
         if mine != theirs:
@@ -153,6 +163,118 @@ class SweepResult(list):
     failures: list[dict]
 
 
+def _last_metrics(run: str) -> dict:
+    """The last logged step of a trial and its latest meta-test return (or Q loss), from ``metrics.jsonl``."""
+    out: dict = {}
+    try:
+        with open(os.path.join(run, "metrics.jsonl"), "rb") as fh:
+            fh.seek(0, os.SEEK_END)
+            start = max(0, fh.tell() - 65536)
+            fh.seek(start)
+            lines = fh.read().decode("utf-8", "replace").splitlines()[1 if start else 0:]  # a cut first line
+    except OSError:
+        return out
+    for line in lines:
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        out["step"] = rec.get("step", out.get("step"))
+        for k in ("eval/return_ood", "loss_q"):
+            if k in rec:
+                out[k] = rec[k]
+    return out
+
+
+class SweepMonitor:
+    """The state of every trial while a sweep runs. A trial is done or failed when its result came back,
+    running when its run directory was written since the sweep started (any backend: the files are the
+    signal), else queued (possibly with steps from an earlier, interrupted sweep)."""
+
+    def __init__(self, ts: list[dict], every: float = 60.0, stream=None):
+        self.ts, self.every, self.stream = ts, every, stream or sys.stdout
+        self.start = time.time()
+        self.results: dict[str, dict] = {}
+        self._stop = threading.Event()
+        self._thread = None
+        self._live = None
+
+    def finished(self, r: dict) -> None:
+        self.results[r["run"]] = r
+
+    def _touched(self, run: str) -> bool:
+        for f in ("metrics.jsonl", "config.json", "checkpoint.pt"):
+            try:
+                if os.path.getmtime(os.path.join(run, f)) >= self.start:
+                    return True
+            except OSError:
+                pass
+        return False
+
+    def rows(self) -> list[dict]:
+        out = []
+        for t in self.ts:
+            r = self.results.get(t["run"])
+            state = ("done" if r["ok"] else "failed") if r else ("running" if self._touched(t["run"]) else "queued")
+            m = _last_metrics(t["run"])
+            metric = (f"return_ood {m['eval/return_ood']:.2f}" if "eval/return_ood" in m else
+                      f"loss_q {m['loss_q']:.3g}" if "loss_q" in m else "")
+            out.append({"run": t["run"], "state": state, "step": m.get("step"), "steps": t.get("steps"),
+                        "metric": metric, "error": r.get("error") if r and not r["ok"] else None})
+        return out
+
+    def line(self) -> str:
+        rows = self.rows()
+        count = {s: sum(r["state"] == s for r in rows) for s in ("done", "running", "queued", "failed")}
+        head = (f"{time.strftime('%H:%M:%S')} sweep: {count['done']}/{len(rows)} done, {count['running']} running, "
+                f"{count['queued']} queued, {count['failed']} failed")
+        busy = [f"{r['run']} step {r['step'] or 0}/{r['steps'] or '?'} {r['metric']}".rstrip()
+                for r in rows if r["state"] == "running"]
+        return head + ("; running: " + "; ".join(busy) if busy else "")
+
+    def table(self):
+        from rich.table import Table
+
+        tab = Table(title=f"tcmrl sweep ({len(self.ts)} trials)", expand=False)
+        for col in ("trial", "state", "step", "last metric"):
+            tab.add_column(col)
+        colour = {"done": "green", "running": "cyan", "queued": "dim", "failed": "red"}
+        for r in self.rows():
+            step = f"{r['step'] or 0}/{r['steps'] or '?'}" if r["step"] is not None or r["state"] == "running" else ""
+            tab.add_row(r["run"], f"[{colour[r['state']]}]{r['state']}[/]", step, r["error"] or r["metric"])
+        return tab
+
+    def __enter__(self) -> SweepMonitor:
+        if self.every <= 0:
+            return self
+        if getattr(self.stream, "isatty", lambda: False)():
+            from rich.live import Live
+
+            self._live = Live(self.table(), refresh_per_second=1, transient=False)
+            self._live.__enter__()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        wait = 2.0 if self._live else self.every
+        while not self._stop.wait(wait):
+            if self._live:
+                self._live.update(self.table())
+            else:
+                print(self.line(), file=self.stream, flush=True)
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread:
+            self._thread.join()
+        if self._live:
+            self._live.update(self.table())
+            self._live.__exit__(*exc)
+        elif self.every > 0:
+            print(self.line(), file=self.stream, flush=True)
+
+
 def _collect_first(grid: dict) -> None:
     """Datasets are made once, before the trials fan out (parallel trials must not race on them)."""
     from tcmrl.data import collect
@@ -164,21 +286,37 @@ def _collect_first(grid: dict) -> None:
 
 
 def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str | None = None,
-          say=None) -> SweepResult:
-    """Run every trial (``safe_trial``), say each as it ends, report the finished ones."""
+          say=None, status_every: float = 0.0) -> SweepResult:
+    """Run every trial (``safe_trial``), say each as it ends, report the finished ones; ``status_every`` > 0:
+    show every trial's state while it runs (``SweepMonitor``: a live table on a terminal, else a line per
+    ``status_every`` seconds)."""
     _collect_first(grid)
     ts = trials(grid)
     results: list[dict] = []
+    with SweepMonitor(ts, status_every) as monitor:
+        _run_all(ts, backend, workers or grid.get("workers") or 0, results, monitor, say)
+    order = {t["run"]: i for i, t in enumerate(ts)}
+    results.sort(key=lambda r: order[r["run"]])
+    out = SweepResult(r["run"] for r in results if r["ok"])
+    out.failures = [r for r in results if not r["ok"]]
+    if out:
+        from tcmrl.analysis.report import report
 
+        report(list(out), report_dir or os.path.join(grid["out"], "report"))
+    return out
+
+
+def _run_all(ts: list[dict], backend: str, workers: int, results: list, monitor: SweepMonitor, say) -> None:
     def done(r: dict) -> None:
         results.append(r)
+        monitor.finished(r)
         if say:
             n_fail = sum(not x["ok"] for x in results)
             state = "done" if r["ok"] else f"FAILED ({r['error']})"
             say(f"[{len(results)}/{len(ts)} trials, {n_fail} failed] {r['run']}: {state}")
 
     if backend == "local":
-        n = workers or grid.get("workers") or os.cpu_count() or 1
+        n = workers or os.cpu_count() or 1
         if n == 1:
             for t in ts:
                 done(safe_trial(t))
@@ -199,12 +337,3 @@ def sweep(grid: dict, backend: str = "local", workers: int = 0, report_dir: str 
             done(ray.get(ready[0]))
     else:
         raise ConfigError(f"unknown backend '{backend}' (local | ray)")
-    order = {t["run"]: i for i, t in enumerate(ts)}
-    results.sort(key=lambda r: order[r["run"]])
-    out = SweepResult(r["run"] for r in results if r["ok"])
-    out.failures = [r for r in results if not r["ok"]]
-    if out:
-        from tcmrl.analysis.report import report
-
-        report(list(out), report_dir or os.path.join(grid["out"], "report"))
-    return out

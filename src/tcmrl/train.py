@@ -29,9 +29,10 @@ import torch
 
 from tcmrl import evaluation
 from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint, write_run_info
-from tcmrl.config import TrainConfig, load_config
+from tcmrl.config import RUNTIME_FIELDS, TrainConfig, load_config
 from tcmrl.context import infer
 from tcmrl.data import TaskData, load
+from tcmrl.device import make_generator, resolve_device
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir, write_json
@@ -77,7 +78,7 @@ def peak_rss_gib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20  # elsewhere: the best there is
 
 
-def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> None:
+def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int, device=None) -> None:
     """Refuse a meta-batch whose context pass cannot fit in memory, before allocating it: the encoder's
     inputs and activations (forward and backward) for B x J sequences of T transitions."""
     width = cfg.enc_hidden or cfg.hidden  # (the method's own modules are left out: a lower bound)
@@ -85,7 +86,10 @@ def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> N
     per_transition = 4 * (2 * (2 * obs_dim + act_dim + 1) + 3 * width * layers + 4 * cfg.latent)
     need = cfg.meta_batch * cfg.n_ctx_traj * T * per_transition
     try:
-        avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        if device is not None and device.type == "cuda":
+            avail = torch.cuda.get_device_properties(device).total_memory
+        else:
+            avail = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError, AttributeError):
         return
     # the networks: ~10 MLPs of n_hidden layers (policy, Q ensemble, V, V target, D, the encoder, a method's
@@ -102,16 +106,38 @@ def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int) -> N
                           f"machine's {avail / 2**30:.1f} GiB (lower 'K', 'ctx_concat', 'meta_batch' or 'n_ctx_traj')")
 
 
-def _context_spread(c_seq: torch.Tensor) -> dict[str, float]:
+def _context_spread(c_seq: torch.Tensor) -> dict[str, torch.Tensor]:
     """Mean Euclidean distance of same-task and of different-task sequence contexts in the batch (B, J, z):
     a cheap watch on collapse (both near 0) or on contexts that ignore the task (equal)."""
     B, J, z = c_seq.shape
     d = torch.cdist(c_seq.reshape(B * J, z), c_seq.reshape(B * J, z))
-    same = torch.arange(B).repeat_interleave(J)
+    same = torch.arange(B, device=c_seq.device).repeat_interleave(J)
     same = same[:, None] == same[None, :]
-    off = ~torch.eye(B * J, dtype=torch.bool)
-    intra = d[same & off].mean().item() if J > 1 else float("nan")
-    return {"ctx_dist_intra": intra, "ctx_dist_inter": d[~same].mean().item() if B > 1 else float("nan")}
+    off = ~torch.eye(B * J, dtype=torch.bool, device=c_seq.device)
+    nan = torch.full((), float("nan"), device=c_seq.device)
+    # a masked sum over a known count, not d[mask].mean(): boolean indexing waits on the device for the count
+    intra = (d * (same & off)).sum() / (B * J * (J - 1)) if J > 1 else nan
+    inter = (d * ~same).sum() / (B * J * (B - 1) * J) if B > 1 else nan
+    return {"ctx_dist_intra": intra, "ctx_dist_inter": inter}
+
+
+def _device_of(values) -> torch.device | None:
+    return next((v.device for v in values if isinstance(v, torch.Tensor)), None)
+
+
+def host_values(logs: dict) -> dict[str, float]:
+    """Logged values (0-dim tensors or numbers) as floats, read back from the device in one copy."""
+    if not logs:
+        return {}
+    dev = _device_of(logs.values())
+    vals = torch.stack([torch.as_tensor(v, dtype=torch.float64, device=dev).reshape(()) for v in logs.values()])
+    return dict(zip(logs, vals.tolist()))
+
+
+def mean_values(acc: dict[str, list]) -> dict[str, float]:
+    """The mean of each metric over the steps since the last log (in float64), in one device-to-host copy."""
+    return host_values({k: torch.stack([torch.as_tensor(x, dtype=torch.float64, device=_device_of(v)).reshape(())
+                                        for x in v]).mean() for k, v in acc.items()})
 
 
 class Trainer:
@@ -127,7 +153,8 @@ class Trainer:
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         pin_mmap_threshold(cfg.malloc_mmap_threshold_mib)
-        if cfg.matmul_precision == "bf16" and not bf16_matmul_supported():
+        self.device = agent.device if agent is not None else resolve_device(cfg.device)
+        if cfg.matmul_precision == "bf16" and self.device.type == "cpu" and not bf16_matmul_supported():
             raise ConfigError("config field 'matmul_precision' = 'bf16' needs a CPU with bf16 matmul units "
                               "(AMX or AVX512-BF16); this one has none")
         self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)
@@ -136,7 +163,7 @@ class Trainer:
         if self.family.test_tasks != ds.split.get("test_tasks"):
             raise ConfigError(f"{cfg.data}: the dataset's test split differs from family '{cfg.family}' "
                               "with its seed (dataset made by another tcmrl version?)")
-        self.data = TaskData.from_dataset(ds, "train")
+        self.data = TaskData.from_dataset(ds, "train").to(self.device)
         if cfg.meta_batch > self.data.n_tasks:
             raise ConfigError(f"config field 'meta_batch' = {cfg.meta_batch} exceeds the "
                               f"{self.data.n_tasks} training tasks")
@@ -147,8 +174,8 @@ class Trainer:
         if need > self.seq_len * self.concat:
             raise ConfigError(f"config field 'K' = {need} exceeds the context sequence length "
                               f"{self.seq_len * self.concat}")
-        _check_batch_fits(cfg, self.seq_len * self.concat, ds.obs_dim, ds.act_dim)
-        self.agent = agent if agent is not None else Agent.build(cfg, ds.obs_dim, ds.act_dim)
+        _check_batch_fits(cfg, self.seq_len * self.concat, ds.obs_dim, ds.act_dim, self.device)
+        self.agent = agent if agent is not None else Agent.build(cfg, ds.obs_dim, ds.act_dim, self.device)
         self.encoder, self.ac, self.method = self.agent.encoder, self.agent.ac, self.agent.method
         # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
         # point-robot step on 2 cores, measured), and none of torch.optim's import cost (tcmrl/optim.py)
@@ -157,7 +184,7 @@ class Trainer:
         self.backbone = BACKBONES[cfg.backbone](self.ac, cfg)
         self.opt_dual, self.opt_alpha = self.backbone.opt_dual, self.backbone.opt_alpha
         self.rng = np.random.default_rng(cfg.seed)
-        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.gen = make_generator(self.device, cfg.seed)
         self.step = 0
         self.train_time = 0.0
         if read_only and not resume:
@@ -173,7 +200,8 @@ class Trainer:
                     raise ConfigError(f"{run_dir}: nothing to resume (no {CHECKPOINT})")
                 saved = load_config(cfg_path)
                 if saved != cfg:
-                    diff = sorted(k for k in vars(cfg) if getattr(cfg, k) != getattr(saved, k) and k != "steps")
+                    diff = sorted(k for k in vars(cfg)
+                                  if getattr(cfg, k) != getattr(saved, k) and k not in RUNTIME_FIELDS)
                     if diff:
                         raise ConfigError(f"{cfg_path}: --resume with a different config (fields {diff})")
                 self.load_checkpoint()
@@ -212,11 +240,14 @@ class Trainer:
         return ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng if rng is None else rng, gen, c_task=c_task,
                             task_rows=rows, step=self.step)
 
-    def train_step(self) -> dict[str, float]:
+    def train_step(self, sync: bool = True) -> dict:
+        """One gradient step; its logs as floats, or (``sync=False``, as ``fit`` and the benchmark call it) as
+        0-dim tensors still on the device, so that the step never waits for the device."""
         with matmul_precision(self.cfg.matmul_precision):
-            return self._train_step()
+            logs = self._train_step()
+        return host_values(logs) if sync else logs
 
-    def _train_step(self) -> dict[str, float]:
+    def _train_step(self) -> dict:
         batch = self.context_batch(*self.sample())
         method_loss, logs = self.method.loss(batch)
         logs.update(_context_spread(batch.c_seq.detach()))
@@ -229,7 +260,7 @@ class Trainer:
         rl_loss.backward()
         self.opt.step()
         self.backbone.after_step(rl_logs)
-        logs.update(rl_logs, loss_context=method_loss.item())
+        logs.update(rl_logs, loss_context=method_loss.detach())
         return logs
 
     def release(self) -> None:
@@ -243,25 +274,39 @@ class Trainer:
         st = {"step": self.step, "train_time": self.train_time, **{k: m.state_dict() for k, m in
                                                                     self.agent.modules().items()},
               "opt": self.opt.state_dict(), **{k: o.state_dict() for k, o in self.backbone.optimisers().items()},
-              "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state()}
+              "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state(),
+              "gen_device": self.device.type}
         extra = self.method.extra_state()
         if extra:
             st["method_extra"] = extra
         return st
+
+    def _set_generator_state(self, st: dict) -> None:
+        """The torch generator's state of the checkpoint; a run moved between CPU and CUDA (whose generator
+        states differ) continues from a generator seeded with (seed, step) instead, and says so."""
+        if st.get("gen_device", "cpu") == self.device.type:
+            self.gen.set_state(st["gen"].cpu())
+            return
+        import warnings
+
+        made = st.get("gen_device", "cpu")
+        warnings.warn(f"{self.run_dir}: checkpoint made on {made}, resumed on {self.device.type}: continues from a "
+                      "fresh random stream (not bit-identical to an uninterrupted run)", stacklevel=2)
+        self.gen.manual_seed(int(np.random.SeedSequence([self.cfg.seed, int(st["step"])]).generate_state(1)[0]))
 
     def save_checkpoint(self) -> None:
         with atomic_path(os.path.join(self.run_dir, CHECKPOINT)) as tmp:
             torch.save(self.state(), tmp)
 
     def load_checkpoint(self) -> None:
-        st = read_checkpoint(self.run_dir)
+        st = read_checkpoint(self.run_dir, self.device)
         try:
             self.agent.load_state(st)
             self.opt.load_state_dict(st["opt"])
             for k, o in self.backbone.optimisers().items():
                 o.load_state_dict(st[k])
             self.rng.bit_generator.state = json.loads(st["rng"])
-            self.gen.set_state(st["gen"])
+            self._set_generator_state(st)
         except Exception as e:
             raise ConfigError(f"{os.path.join(self.run_dir, CHECKPOINT)}: cannot load checkpoint "
                               f"({type(e).__name__}: {e})") from None
@@ -281,7 +326,8 @@ class Trainer:
         """Train until ``cfg.steps`` (or ``stop_at``, to simulate an interruption in tests)."""
         cfg = self.cfg
         end = min(cfg.steps, stop_at) if stop_at is not None else cfg.steps
-        log = make_loggers(self.run_dir, purge_after=self.step)
+        log = make_loggers(self.run_dir, purge_after=self.step, wandb_project=cfg.wandb_project,
+                           config=json.loads(cfg.to_json()))
         if self.step == 0:
             log.text("config", "```json\n" + cfg.to_json() + "\n```")
         bar = progress_bar(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
@@ -291,7 +337,7 @@ class Trainer:
         try:
             while self.step < end:
                 t0 = time.perf_counter()
-                logs = self.train_step()
+                logs = self.train_step(sync=False)
                 self.train_time += time.perf_counter() - t0
                 self.step += 1
                 bar.update(1)
@@ -299,7 +345,7 @@ class Trainer:
                     acc.setdefault(k, []).append(v)
                 if self.step % cfg.log_every == 0 or self.step == end:
                     now = time.perf_counter()
-                    means = {k: float(np.mean(v)) for k, v in acc.items()}
+                    means = mean_values(acc)
                     means["steps_per_s"] = (self.step - s_last) / max(now - t_last, 1e-9)
                     t_last, s_last, acc = now, self.step, {}
                     log.log(self.step, means)
@@ -316,7 +362,9 @@ class Trainer:
         summary = {"step": self.step, "train_time_s": self.train_time,
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
                    "peak_rss_gib_this_process": peak_rss_gib(),
-                   "torch_threads": torch.get_num_threads()}
+                   "torch_threads": torch.get_num_threads(), "device": str(self.device)}
+        if self.device.type == "cuda":
+            summary["peak_gpu_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2 ** 30
         write_json(os.path.join(self.run_dir, "train_summary.json"), summary, sort_keys=True)
         return summary
 

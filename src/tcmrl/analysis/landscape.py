@@ -20,6 +20,7 @@ import os
 import numpy as np
 import torch
 
+from tcmrl.device import make_generator
 from tcmrl.files import atomic_path, write_json
 from tcmrl.nets import matmul_precision
 
@@ -27,7 +28,7 @@ from tcmrl.nets import matmul_precision
 def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list[torch.Tensor]:
     out = []
     for p in params:
-        d = torch.randn(p.shape, generator=gen)
+        d = torch.randn(p.shape, generator=gen).to(p.device)  # drawn on the CPU: the same plane on any device
         if p.dim() >= 2:
             d = d * (p.norm(dim=tuple(range(1, p.dim())), keepdim=True) /
                      d.norm(dim=tuple(range(1, p.dim())), keepdim=True).clamp(min=1e-12))
@@ -38,16 +39,16 @@ def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list
 
 
 def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1, seed: int = 0,
-              out_dir: str | None = None, data: str | None = None) -> dict:
+              out_dir: str | None = None, data: str | None = None, device: str | None = None) -> dict:
     """At the run's own matmul precision (``matmul_precision`` of its config); reads the run, writes only
-    ``out_dir`` (default ``RUN/landscape``)."""
+    ``out_dir`` (default ``RUN/landscape``); ``device``: default the run's."""
     import dataclasses
 
     from tcmrl.agent import resolve_data
     from tcmrl.config import load_config
 
     cfg = load_config(os.path.join(run_dir, "config.json"))
-    cfg = dataclasses.replace(cfg, data=resolve_data(run_dir, cfg, data))
+    cfg = dataclasses.replace(cfg, data=resolve_data(run_dir, cfg, data), device=device or cfg.device)
     with matmul_precision(cfg.matmul_precision):
         return _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir)
 
@@ -64,7 +65,7 @@ def _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir) -> dict:
     def loss() -> torch.Tensor:
         total = 0.0
         for k, (rl, ctx) in enumerate(batches):
-            b = tr.context_batch(rl, ctx, np.random.default_rng([seed, k]), torch.Generator().manual_seed(k))
+            b = tr.context_batch(rl, ctx, np.random.default_rng([seed, k]), make_generator(tr.device, k))
             b.train = False  # a method's own optimisers (E6) must not step here
             total = total + tr.method.loss(b)[0]
         return total / n_batches

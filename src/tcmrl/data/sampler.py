@@ -3,12 +3,14 @@
 ``TaskData.from_dataset(ds, split="train")`` holds the chosen tasks' trajectories as one packed
 float32 table with a row per (task, trajectory, step), fields side by side. Every sampler draws
 for all tasks of a meta-batch at once (one fancy-index gather), with no Python loop over tasks;
-the returned torch tensors are zero-copy views of the gathered rows.
+the returned torch tensors are zero-copy views of the gathered rows. ``to(device)`` keeps the table on
+a GPU and gathers there: the indices are still drawn by numpy on the host (the same transitions on any
+device), and only they cross to the device each step.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -27,6 +29,8 @@ class TaskData:
     slices: dict[str, slice]  # field -> its columns in ``packed``
     max_traj: int
     horizon: int
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    _packed_dev: torch.Tensor | None = None  # ``packed`` on ``device`` (None on the CPU)
 
     @classmethod
     def from_dataset(cls, ds: Dataset, split: str = "train", task_ids=None) -> TaskData:
@@ -57,8 +61,19 @@ class TaskData:
     def field_dims(self) -> dict[str, int]:
         return {k: s.stop - s.start for k, s in self.slices.items()}
 
+    def to(self, device) -> TaskData:
+        """This data gathering on ``device`` (a copy of the packed table is kept there; self on the CPU)."""
+        device = torch.device(device)
+        if device.type == "cpu":
+            return self
+        return replace(self, device=device, _packed_dev=torch.from_numpy(self.packed).to(device))
+
     def _gather(self, flat_idx: np.ndarray) -> dict[str, torch.Tensor]:
-        batch = torch.from_numpy(np.take(self.packed, flat_idx, axis=0))  # take: ~3x faster than a[idx]
+        if self._packed_dev is None:
+            batch = torch.from_numpy(np.take(self.packed, flat_idx, axis=0))  # take: ~3x faster than a[idx]
+        else:
+            idx = torch.from_numpy(flat_idx).to(self.device, non_blocking=True)
+            batch = self._packed_dev[idx]
         return {k: batch[..., sl] for k, sl in self.slices.items()}
 
     def sample_transitions(self, rows, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
@@ -84,5 +99,5 @@ class TaskData:
         t = start[..., None] + np.arange(L)
         mask = t < tlen[..., None]
         out = self._gather((traj * self.horizon)[..., None] + np.minimum(t, self.horizon - 1))
-        out["mask"] = torch.from_numpy(mask)
+        out["mask"] = torch.from_numpy(mask).to(self.device)
         return out

@@ -90,7 +90,7 @@ class ContextBatch:
     def labels(self) -> torch.Tensor:
         """Task label (row in the meta-batch) of each flattened sequence context, shape (B*J,)."""
         b, j = self.c_seq.shape[:2]
-        return torch.arange(b).repeat_interleave(j)
+        return torch.arange(b, device=self.c_seq.device).repeat_interleave(j)
 
 
 @dataclass

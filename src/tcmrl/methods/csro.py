@@ -83,6 +83,6 @@ class CSRO(ContextMethod):
         l_psi = psi_loss(c.detach(), mu, var, mask)
         p, n = club_terms(c, mu.detach(), var.detach(), mask)
         l_club = p - n
-        l_dm = dm_loss(batch.c_task, torch.arange(B), cfg)
+        l_dm = dm_loss(batch.c_task, torch.arange(B, device=batch.c_task.device), cfg)
         total = cfg.w_psi * l_psi + cfg.w_club * l_club + cfg.w_dm * l_dm
-        return total, {"L_psi": l_psi.item(), "L_club": l_club.item(), "L_Dm": l_dm.item()}
+        return total, {"L_psi": l_psi.detach(), "L_club": l_club.detach(), "L_Dm": l_dm.detach()}

@@ -42,8 +42,8 @@ def gaussian_entropy(a: torch.Tensor, jitter: float = 1e-5) -> torch.Tensor:
     """Entropy of the Gaussian fitted to samples ``a`` (..., b, d): 1/2 log det(2 pi e (Sigma + jitter I))."""
     b, d = a.shape[-2:]
     centred = a - a.mean(-2, keepdim=True)
-    cov = centred.transpose(-1, -2) @ centred / (b - 1) + jitter * torch.eye(d)
-    chol = torch.linalg.cholesky(cov)
+    cov = centred.transpose(-1, -2) @ centred / (b - 1) + jitter * torch.eye(d, device=a.device)
+    chol = torch.linalg.cholesky_ex(cov).L  # _ex: no error check, which would wait on a GPU each step
     return 0.5 * d * math.log(2 * math.pi * math.e) + torch.log(torch.diagonal(chol, dim1=-2, dim2=-1)).sum(-1)
 
 
@@ -75,7 +75,7 @@ class ERTRL(ContextMethod):
             self.opt_d.load_state_dict(state["opt_d"])
 
     def generate(self, s: torch.Tensor, c: torch.Tensor, generator) -> torch.Tensor:
-        eps = torch.randn(*s.shape[:-1], self.cfg.noise_dim, generator=generator)
+        eps = torch.randn(*s.shape[:-1], self.cfg.noise_dim, generator=generator, device=s.device)
         return torch.tanh(self.G(torch.cat([s, c, eps], -1)))
 
     def disc_logit(self, a, s, c) -> torch.Tensor:
@@ -97,7 +97,7 @@ class ERTRL(ContextMethod):
         l_g.backward()
         self.opt_g.step()
         self.D.requires_grad_(True)
-        return l_d.item(), l_g.item()
+        return l_d.detach(), l_g.detach()
 
     def loss(self, batch: ContextBatch):
         cfg = self.cfg
@@ -113,6 +113,6 @@ class ERTRL(ContextMethod):
         h = gaussian_entropy(self.generate(s, c_live, batch.generator))  # (B,)
         self.G.requires_grad_(True)
         l_ent = -h.mean()
-        l_dm = dm_loss(batch.c_task, torch.arange(batch.c_task.shape[0]), cfg)
-        logs.update(L_ent=l_ent.item(), L_Dm=l_dm.item())
+        l_dm = dm_loss(batch.c_task, torch.arange(batch.c_task.shape[0], device=batch.c_task.device), cfg)
+        logs.update(L_ent=l_ent.detach(), L_Dm=l_dm.detach())
         return cfg.w_ent * l_ent + cfg.w_dm * l_dm, logs

@@ -94,4 +94,4 @@ class FOCAL(ContextMethod):
     def loss(self, batch: ContextBatch):
         z = batch.c_seq.reshape(-1, batch.c_seq.shape[-1])
         l_dm = dm_loss(z, batch.labels, self.cfg)
-        return self.cfg.w_dm * l_dm, {"L_Dm": l_dm.item()}
+        return self.cfg.w_dm * l_dm, {"L_Dm": l_dm.detach()}

@@ -41,7 +41,7 @@ def farthest_candidate(candidates: torch.Tensor, used: torch.Tensor | None) -> t
     is largest; with none used yet, the first candidate."""
     n = candidates.shape[0]
     if used is None or used.shape[1] == 0:
-        return torch.zeros(n, dtype=torch.long)
+        return torch.zeros(n, dtype=torch.long, device=candidates.device)
     d = ((candidates[:, :, None, :] - used[:, None, :, :]) ** 2).mean(-1)  # (n, k, u)
     return d.min(-1).values.argmax(-1)
 
@@ -57,17 +57,19 @@ class IDAQStrategy(TestStrategy):
     def begin(self, view) -> None:
         super().begin(view)
         n, z = view.n, view.train_contexts.shape[-1]
-        self.used = torch.zeros(n, 0, z)
+        self.dev = dev = view.train_contexts.device
+        self.used = torch.zeros(n, 0, z, device=dev)
         self.best = np.full(n, -np.inf)
-        self.best_context = torch.zeros(n, z)  # the context that produced the best return (the final one)
-        self.kept_sum, self.kept_count = torch.zeros(n, z), torch.zeros(n, 1)  # the kept transitions (mean)
+        self.best_context = torch.zeros(n, z, device=dev)  # the context that produced the best return (the final one)
+        # the kept transitions (mean)
+        self.kept_sum, self.kept_count = torch.zeros(n, z, device=dev), torch.zeros(n, 1, device=dev)
 
     def acting_context(self, e: int) -> torch.Tensor:
         n_explore = self.n_explore or 10 ** 9
         if e < n_explore:
             Z = self.view.train_contexts
-            cand = torch.as_tensor(self.view.rng.integers(len(Z), size=(self.view.n, self.n_cand)))
-            pick = Z[cand[torch.arange(self.view.n), farthest_candidate(Z[cand], self.used)]]
+            cand = torch.as_tensor(self.view.rng.integers(len(Z), size=(self.view.n, self.n_cand)), device=self.dev)
+            pick = Z[cand[torch.arange(self.view.n, device=self.dev), farthest_candidate(Z[cand], self.used)]]
             self.used = torch.cat([self.used, pick[:, None]], 1)
             return pick
         return self.kept_sum / self.kept_count.clamp(min=1)
@@ -75,7 +77,8 @@ class IDAQStrategy(TestStrategy):
     def end_episode(self, e: int, returns, episode_context, used) -> None:
         # (the kept context is a mean of episode contexts, each episode weighing the same: episodes are
         # one horizon long except after an early termination)
-        better = torch.as_tensor(returns > self.best)[:, None]
+        better_np = returns > self.best
+        better = torch.as_tensor(better_np, device=self.dev)[:, None]
         if e < (self.n_explore or 10 ** 9):  # the kept context becomes this episode's alone
             self.kept_sum = torch.where(better, episode_context, self.kept_sum)
             self.kept_count = torch.where(better, torch.ones_like(self.kept_count), self.kept_count)
@@ -84,7 +87,7 @@ class IDAQStrategy(TestStrategy):
             self.kept_count = torch.where(better, self.kept_count + 1, self.kept_count)
         better = better[:, 0]
         self.best_context = torch.where(better[:, None], used, self.best_context)
-        self.best = np.where(better.numpy(), returns, self.best)
+        self.best = np.where(better_np, returns, self.best)
 
     def final_context(self, running: torch.Tensor) -> torch.Tensor:
         return self.best_context
@@ -104,8 +107,8 @@ class IDAQ(ContextMethod):
     variants = {"full": {}, "native": dict(adapt_episodes=10, n_explore=10)}
 
     def loss(self, batch: ContextBatch):
-        l_dm = dm_loss(batch.c_task, torch.arange(batch.c_task.shape[0]), self.cfg)
-        return self.cfg.w_dm * l_dm, {"L_Dm": l_dm.item()}
+        l_dm = dm_loss(batch.c_task, torch.arange(batch.c_task.shape[0], device=batch.c_task.device), self.cfg)
+        return self.cfg.w_dm * l_dm, {"L_Dm": l_dm.detach()}
 
     def test_strategy(self):
         native = _N_EXPLORE_NATIVE.get(self.train_cfg.family) if self.train_cfg.variant == "native" else None

@@ -121,7 +121,7 @@ def _info_nce(prior, target, W, labels, win_valid) -> torch.Tensor:
     """Mean over valid (row, t) of -log softmax_b(prior_a^t W target_b^t)[a]; same-task b != a masked."""
     n = prior.shape[0]
     scores = torch.einsum("atz,zy,bty->tab", prior, W, target)  # (Tw, N, N)
-    eye = torch.eye(n, dtype=torch.bool)
+    eye = torch.eye(n, dtype=torch.bool, device=prior.device)
     same_task = (labels[:, None] == labels[None, :]) & ~eye
     invalid_col = (~win_valid).T[:, None, :] & ~eye  # partner windows that run past an episode end
     scores = scores.masked_fill(same_task[None] | invalid_col, float("-inf"))
@@ -142,7 +142,8 @@ def cyclic_losses(c_t, step_valid, labels, W, inv, K: int, use_for=True, use_bac
     zero = c_t.sum() * 0.0
     S = F.pad(torch.cumsum(c_t, 1), (0, 0, 1, 0))  # S[:, u] = sum of c^0 .. c^{u-1}
     Mv = F.pad(torch.cumsum(step_valid.float(), 1), (1, 0))
-    t = torch.arange(T - K + 1) if starts is None else torch.as_tensor(starts)
+    dev = c_t.device
+    t = torch.arange(T - K + 1, device=dev) if starts is None else torch.as_tensor(starts, device=dev)
     win_valid = (Mv[:, t + K] - Mv[:, t]) == K  # (N, Tw) every step of the window is real data
     l_for = l_back = l_inv = zero
     if use_for:
@@ -238,26 +239,26 @@ class TCMRL(ContextMethod):
         B, J, T, z = batch.c_t.shape
         c = batch.c_seq.reshape(B * J, z)
         labels = batch.labels
-        logs: dict[str, float] = {}
+        logs: dict = {}  # 0-dim tensors (read back to the host only when logged) and floats
         steps = None
         if cfg.est_steps and cfg.est_steps < T:  # long sequences: a random subset of steps
-            steps = torch.as_tensor(np.sort(batch.rng.choice(T, cfg.est_steps, replace=False)))
+            steps = torch.as_tensor(np.sort(batch.rng.choice(T, cfg.est_steps, replace=False)), device=c.device)
         l_r, l_s = estimator_losses(self.r_est, self.s_est, batch.c_seq, batch.ctx, batch.mask, steps)
         total = cfg.w_r * l_r + cfg.w_s * l_s
-        logs.update(L_r=l_r.item(), L_s=l_s.item())
+        logs.update(L_r=l_r.detach(), L_s=l_s.detach())
         if cfg.w_dm:
             l_dm = dm_loss(c, labels, cfg)
             total = total + cfg.w_dm * l_dm
-            logs["L_Dm"] = l_dm.item()
+            logs["L_Dm"] = l_dm.detach()
         if cfg.w_cm:
             i, j, k, case = draw_cm_triples(B, J, cfg.cm_pairs or B * J, batch.rng)
             n = min(cfg.cm_anchor, batch.rl["obs"].shape[1])
-            kt = torch.as_tensor(k)
-            l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, torch.as_tensor(i), torch.as_tensor(j),
+            kt, it, jt = (torch.as_tensor(x, device=c.device) for x in (k, i, j))
+            l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, it, jt,
                                               batch.rl["obs"][kt, :n], batch.rl["act"][kt, :n],
                                               detach_target=not cfg.cm_grad)
             total = total + cfg.w_cm * l_cm
-            logs["L_Cm"] = l_cm.item()
+            logs["L_Cm"] = l_cm.detach()
             freq = np.bincount(case, minlength=3) / len(case)
             logs.update({f"cm_case_{name}": float(f) for name, f in zip(CASES, freq)})
         if cfg.w_cycl and (cfg.use_for or cfg.use_back or cfg.use_inv):
@@ -269,5 +270,5 @@ class TCMRL(ContextMethod):
                                                  labels, self.W, self.inv, cfg.K, cfg.use_for, cfg.use_back,
                                                  cfg.use_inv, starts)
             total = total + cfg.w_cycl * (l_for + l_back + l_inv)
-            logs.update(L_For=l_for.item(), L_Back=l_back.item(), L_Inv=l_inv.item())
+            logs.update(L_For=l_for.detach(), L_Back=l_back.detach(), L_Inv=l_inv.detach())
         return total, logs

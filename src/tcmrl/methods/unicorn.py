@@ -92,4 +92,4 @@ class UNICORN(ContextMethod):
         l_s = self.dec_s.nll(x, ctx["next_obs"] - ctx["obs"], batch.mask, cfg.bound_penalty)
         l_r = self.dec_r.nll(x, ctx["ctx_rew"], batch.mask, cfg.bound_penalty)
         l_dm = dm_loss(batch.c_seq.reshape(B * J, z), batch.labels, cfg)
-        return cfg.w_dm * l_dm + l_s + l_r, {"L_Dm": l_dm.item(), "NLL_s": l_s.item(), "NLL_r": l_r.item()}
+        return cfg.w_dm * l_dm + l_s + l_r, {"L_Dm": l_dm.detach(), "NLL_s": l_s.detach(), "NLL_r": l_r.detach()}

@@ -98,10 +98,11 @@ class ActorCritic(nn.Module):
         if brac:
             loss_pi = loss_pi + self.alpha_used(cfg).detach() * div.mean()
             if cfg.divergence == "kl":
-                logs["divergence_pi"] = div.mean().item()  # D̂ at this step's own policy sample
+                logs["divergence_pi"] = div.mean().detach()  # D̂ at this step's own policy sample
         loss_pi = loss_pi + cfg.policy_reg * ((mean ** 2).mean() + (log_std ** 2).mean())
-        logs.update({"loss_q": loss_q.item() / 2, "loss_v": loss_v.item(), "loss_pi": loss_pi.item(),
-                     "q_mean": q_data.mean().item(), "log_pi": logp.mean().item()})
+        # 0-dim tensors, read back to the host only when logged (no device sync per step)
+        logs.update({"loss_q": loss_q.detach() / 2, "loss_v": loss_v.detach(), "loss_pi": loss_pi.detach(),
+                     "q_mean": q_data.mean().detach(), "log_pi": logp.mean().detach()})
         return loss_q + loss_v + loss_pi, logs
 
     @staticmethod
@@ -128,7 +129,7 @@ class ActorCritic(nn.Module):
         loss = -est
         need_mix = (cfg.divergence == "kl" and cfg.dual_penalty > 0) or cfg.dual_gp > 0
         if need_mix:  # actions interpolated between beta's and pi's
-            u = torch.rand(a_beta.shape[:-1] + (1,), generator=generator)
+            u = torch.rand(a_beta.shape[:-1] + (1,), generator=generator, device=a_beta.device)
             a_mix = (u * a_beta + (1 - u) * a_pi).requires_grad_(cfg.dual_gp > 0)
             out = self.dual(torch.cat([sc, a_mix], -1))
             if cfg.divergence == "kl" and cfg.dual_penalty > 0:  # keeps D's output on the scale of the target
@@ -152,11 +153,12 @@ class ActorCritic(nn.Module):
             opt.step()
         return div
 
-    def adapt_alpha(self, div: float, cfg, opt=None) -> None:
+    def adapt_alpha(self, div, cfg, opt=None) -> None:
         """Move alpha toward the target divergence (``alpha_optim``; ``opt`` is the Adam of the "adam" form)."""
         if cfg.alpha_optim == "sgd":
-            with torch.no_grad():
-                self.alpha.add_(cfg.alpha_lr * (float(div) - cfg.target_divergence))
+            with torch.no_grad():  # in float64 then rounded, as a Python float would be, without leaving the device
+                div = torch.as_tensor(div, dtype=torch.float64, device=self.alpha.device)  # a tensor or a number
+                self.alpha.add_(cfg.alpha_lr * (div - cfg.target_divergence))
             return
         loss_alpha = self.alpha * (cfg.target_divergence - div)
         opt.zero_grad(set_to_none=True)
@@ -204,7 +206,7 @@ class BRACSAC:
                 pi_out = ac.pi(sc, generator=generator)
                 a_shared = pi_out[0].detach()
             self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=a_shared)
-            logs["divergence"] = self._div.item()
+            logs["divergence"] = self._div
         loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out)
         logs.update(rl_logs)
         return loss, logs
@@ -214,5 +216,5 @@ class BRACSAC:
         if cfg.brac:  # alpha rises when the divergence exceeds its target
             # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂
             self.ac.adapt_alpha(logs.get("divergence_pi", self._div), cfg, self.opt_alpha)
-            logs["alpha"] = self.ac.alpha_used(cfg).item()
+            logs["alpha"] = self.ac.alpha_used(cfg).detach()
         self.ac.update_targets(cfg.tau)
