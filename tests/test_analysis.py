@@ -91,6 +91,8 @@ def test_sweep_local_and_report(tiny_sweep):
     text = open(out / "runs" / "report" / "report.md").read()
     assert "| point-robot | tcmrl | 2 |" in text and "| point-robot | focal | 2 |" in text
     assert "-4.73 ± 0.12" in text  # the paper's value stands beside ours
+    # the paper's rows of methods not run: SimBelief (Table 6, online), marked as the paper's
+    assert "| point-robot | SimBelief (paper-reported only: online meta-RL" in text and "-99.56 ± 5.55" in text
     rows = open(out / "runs" / "report" / "table2.csv").read().splitlines()
     assert rows[0].startswith("family,method,seeds") and len(rows) == 3
     assert "## Online contexts: task identification" in text
@@ -271,6 +273,16 @@ def test_report_table3_beside_the_paper(tiny_sweep, tmp_path):
     text = open(report([*tcmrl_runs, ablated], str(tmp_path / "rep"), tsne=False)).read()
     assert "## Ablations of TCMRL (Table 3)" in text and "| OOD (paper) |" in text
     assert "| point-robot | no-cm | 1 |" in text and "-4.85 ± 0.12" in text  # the paper's w/o L_Cm cell
+
+
+def test_report_says_why_a_method_has_no_number_in_a_family(tmp_path):
+    from tcmrl.analysis.report import ReportContext, table2_returns_section
+    from tcmrl.config import make_train_config
+
+    run = {"res": {}, "config": make_train_config("point-robot-wind", "anole")}
+    md = "\n".join(table2_returns_section(ReportContext([], {("point-robot-wind", "anole"): [run]}, str(tmp_path))))
+    assert "| point-robot-wind | anole | 1 | | n/a: tasks share one reward function" in md
+    assert "| ANOLE" not in md  # ANOLE is registered: no paper-only row for it
 
 
 def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():

@@ -446,3 +446,101 @@ def test_idaq_meta_tests_with_training_task_contexts(data_file, tmp_path):
     with pytest.raises(ConfigError, match="training tasks' offline contexts"):
         meta_test(agent, get_family("point-robot"), [0, 1])
     assert make_train_config("point-robot", "idaq", variant="native").adapt_episodes == 10
+
+
+# -- ANOLE (BASELINES.md §8) ---------------------------------------------------------------------------
+
+
+def _anole(n_tasks=3, **kw):
+    from types import SimpleNamespace
+
+    from tcmrl.evaluation import TestView
+
+    cfg = make_train_config("point-robot", "anole", preset="tiny", **kw)
+    m = get_method("anole")(cfg, 2, 2)
+    s = m.test_strategy()
+    s.begin(TestView(SimpleNamespace(device=torch.device("cpu")), n_tasks, np.random.default_rng(0), None, 2, 20))
+    return m, s
+
+
+def _episode(rng, n, H=20, rewards=None):
+    obs = rng.standard_normal((n, H, 2)).astype(np.float32)
+    act = rng.uniform(-1, 1, (n, H, 2)).astype(np.float32)
+    nxt = rng.standard_normal((n, H, 2)).astype(np.float32)
+    rew = rng.standard_normal((n, H)).astype(np.float32) if rewards is None else rewards
+    return {"observations": obs, "actions": act, "next_observations": nxt, "rewards": rew,
+            "mask": np.ones((n, H), bool)}
+
+
+def test_anole_unit_cases():
+    from tcmrl.methods.anole import lie_budget, n_candidates, preference_loss, volume_table, window_sums
+
+    # K = 10, eps = 0.2: E = 2, the Hamming ball holds 1 + 10 + 45 = 56, N_c = max(n_train, 1024 // 56 = 18)
+    assert lie_budget(10, 0.2) == 2 and volume_table(10)[10, 3] == 56
+    assert n_candidates(5, 10, 0.2) == 18 and n_candidates(80, 10, 0.2) == 80
+    t = volume_table(4)
+    for r in range(5):
+        for lies in range(-1, 5):
+            assert t[r, lies + 1] == sum(math.comb(r, i) for i in range(lies + 1))  # 0 for lies < 0
+    # equal predicted sums: P = 1/2, BCE = log 2, whichever fragment truly wins
+    x = torch.tensor([1.5, -2.0])
+    assert preference_loss(x, x, torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])).item() == pytest.approx(
+        math.log(2))
+    a = torch.randn(3, 4, 30)
+    slow = torch.stack([a[..., s:s + 7].sum(-1) for s in range(30 - 7 + 1)], -1)
+    assert torch.allclose(window_sums(a, 7), slow, atol=1e-5)
+
+
+def test_anole_berlekamp_choice_equals_the_loop():
+    from tcmrl.methods.anole import berlekamp_choice, volume_table
+
+    rng = np.random.default_rng(1)
+    K, q = 10, 3
+    table = volume_table(K)
+    prefers = rng.random((4, 18, 30)) < 0.5
+    scores = rng.integers(0, q + 1, (4, 18))
+    E = np.array([2, 2, 3, 2])
+    got = berlekamp_choice(prefers, scores, E, q, K, table)
+    for i in range(4):
+        worst = []
+        for p in range(30):
+            vols = []
+            for answer in (False, True):
+                v = 0
+                for c in range(18):
+                    x = scores[i, c] + (prefers[i, c, p] == answer)
+                    v += sum(math.comb(K - q - 1, j) for j in range(E[i] - (q + 1 - x) + 1))
+                vols.append(v)
+            worst.append(max(vols))
+        assert got[i] == int(np.argmin(worst)), i
+
+
+def test_anole_noiseless_oracle_keeps_the_true_embedding_on_top():
+    """With no flips and rewards that the true embedding predicts exactly, the candidate equal to it agrees
+    with every answer: it ends with the maximum score K, and the final context is it."""
+    m, s = _anole(n_tasks=3, noise=0.0)
+    rng = np.random.default_rng(2)
+    true = torch.randn(3, m.latent)
+    s.candidates[:, 0] = true
+    for e in range(2):
+        ep = _episode(rng, 3)
+        ep["rewards"] = s.predicted_rewards(ep)[:, 0, :]  # the true embedding's rewards
+        s.end_episode(e, ep["rewards"].sum(1), None, None, traj=ep)
+    assert s.q == 10 and (s.scores[:, 0] == 10).all() and (s.scores.max(1) == 10).all()
+    others_top = (s.scores[:, 1:] == 10).sum(1)
+    if (others_top == 0).all():
+        assert torch.equal(s.final_context(None), true)
+
+
+def test_anole_the_critic_trains_the_embedding_table_and_nothing_else_does(data_file, tmp_path):
+    tr = Trainer(_cfg(data_file, "anole", steps=1, pref_weight=0.0, kl_weight=0.0), str(tmp_path / "a"))
+    mu0, enc0 = tr.method.mu.detach().clone(), [p.detach().clone() for p in tr.encoder.parameters()]
+    rows = tr.sample()[1]["rows"]
+    tr.rng = np.random.default_rng(tr.cfg.seed)  # the step draws the same batch
+    tr.train_step()
+    tr.release()
+    moved = (tr.method.mu.detach() != mu0).any(1).numpy()
+    assert moved[rows].all() and not np.delete(moved, rows).any()  # L_Q reached exactly the batch's rows
+    assert all(torch.equal(a, b) for a, b in zip(enc0, tr.encoder.parameters()))  # no encoder in ANOLE
+    cfg = make_train_config("point-robot", "anole")
+    assert cfg.latent == 5 and cfg.m.n_queries == 10 and cfg.m.noise == 0.2

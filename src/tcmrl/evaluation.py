@@ -30,6 +30,8 @@ class TestView:
     n: int  # tasks tested at once
     rng: np.random.Generator
     train_contexts: torch.Tensor | None  # (n_train, z): each training task's context from its offline data
+    adapt_episodes: int = 2  # adaptation episodes before the final one
+    horizon: int = 0  # the family's episode length H
 
 
 class TestStrategy:
@@ -49,8 +51,10 @@ class TestStrategy:
         return None
 
     def end_episode(self, e: int, returns: np.ndarray, episode_context: torch.Tensor,
-                    used: torch.Tensor | None) -> None:
-        """After episode ``e``: its returns (n,), the aggregate of its transitions (n, z), the context it used."""
+                    used: torch.Tensor | None, traj: dict | None = None) -> None:
+        """After episode ``e``: its returns (n,), the aggregate of its transitions (n, z), the context it used,
+        and the episode itself (``rollout.run_episodes``' dict: observations, actions, rewards, next_observations,
+        mask, each (n, H, ...))."""
 
     def final_context(self, running: torch.Tensor) -> torch.Tensor:
         """(n, z) context of the deterministic evaluation episode, given the running one."""
@@ -73,7 +77,7 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
     if strategy.needs_train_contexts and train_contexts is None:
         raise ConfigError(f"method '{agent.cfg.method}' meta-tests with its training tasks' offline contexts: "
                           "give the run's dataset (tcmrl evaluate)")
-    strategy.begin(TestView(agent, n, rng, train_contexts))
+    strategy.begin(TestView(agent, n, rng, train_contexts, adapt_episodes, H))
     policy = MetaPolicy(agent, seed)
     policy.reset(n, adapt_episodes * H + 1)
     running = policy.running
@@ -106,7 +110,7 @@ def meta_test(agent, fam, task_ids, adapt_episodes: int = 2, explore_steps: int 
             running.rollback()
             running.extend(c_ep, m)
             running.commit()
-            strategy.end_episode(e, ep_returns[-1], ep_context, fixed)
+            strategy.end_episode(e, ep_returns[-1], ep_context, fixed, traj=traj)
     venv.close()
     return {"task_ids": np.array(task_ids), "episode_returns": np.stack(ep_returns, 1),
             "final_return": ep_returns[-1], "episode_contexts": np.stack(ep_contexts, 1),

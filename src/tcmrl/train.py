@@ -256,7 +256,8 @@ class Trainer:
         # before the RL graph is built (lower peak memory).
         self.opt.zero_grad(set_to_none=True)
         method_loss.backward()
-        rl_loss, rl_logs = self.backbone.losses(batch.rl, batch.c_task, self.gen)
+        c_rl, grad_to_q = self.method.rl_context(batch)  # (E7) default: c_task, detached
+        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q)
         rl_loss.backward()
         self.opt.step()
         self.backbone.after_step(rl_logs)

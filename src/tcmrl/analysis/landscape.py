@@ -76,11 +76,12 @@ def _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir) -> dict:
     # Exact in-plane Hessian at the centre by Hessian-vector products.
     for p in params:
         p.requires_grad_(True)
-    g = torch.autograd.grad(loss(), params, create_graph=True)
+    # (a parameter the loss does not use, such as ANOLE's idle encoder, has a zero gradient and curvature)
+    g = torch.autograd.grad(loss(), params, create_graph=True, allow_unused=True, materialize_grads=True)
     H = np.zeros((2, 2))
     for i, di in enumerate((d1, d2)):
         gd = sum((gi * dd).sum() for gi, dd in zip(g, di))
-        hd = torch.autograd.grad(gd, params, retain_graph=True)
+        hd = torch.autograd.grad(gd, params, retain_graph=True, allow_unused=True, materialize_grads=True)
         for j, dj in enumerate((d1, d2)):
             H[i, j] = float(sum((h * dd).sum() for h, dd in zip(hd, dj)))
     H = (H + H.T) / 2

@@ -26,8 +26,8 @@ from tcmrl.config import config_from_dict, make_train_config, read_json_object
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import atomic_open
-from tcmrl.methods import DEFAULT_METHOD, get_method
-from tcmrl.paper import table2_returns, table9_dataset_returns
+from tcmrl.methods import DEFAULT_METHOD, METHODS, get_method
+from tcmrl.paper import table2_returns, table6_simbelief, table9_dataset_returns
 
 
 def paper_name(method: str) -> str:
@@ -142,7 +142,7 @@ def config_differences(runs: list[dict]) -> list[str]:
         return {**{k: v for k, v in d.items() if k != "method_config"}, **d["method_config"]}
 
     cfgs = [flat(r["config"] if "config" in r else config_from_dict(r["cfg"], "run config")) for r in runs]
-    keys = sorted(set().union(*cfgs) - {"seed"})
+    keys = sorted(set().union(*cfgs) - {"seed", "device", "wandb_project"})  # where it ran changes no result field
     return [k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
 
 
@@ -300,10 +300,14 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
            "| random policy (OOD) | offline-context OOD / ID |",
            "|---|---|---|---|---|---|---|---|---|---|"]
     for (family, method), rs in sorted(main.items()):
-        ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
-        rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
         p_ood = paper.get((paper_family(family), "ood", paper_name(method)))
         p_id = paper.get((paper_family(family), "id", paper_name(method)))
+        why = get_method(method).no_result_families.get(family)
+        if why:  # the method cannot be run faithfully here: say why instead of printing a number
+            md.append(f"| {family} | {method} | {len(rs)} | | n/a: {why} | {pf(p_ood)} | n/a | {pf(p_id)} | | |")
+            continue
+        ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
+        rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
         steps = sorted({r["res"]["step"] for r in rs})
         off = "n/a"
         if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
@@ -312,10 +316,35 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
                   f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} | {off} |")
         rows.append([family, method, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
                      p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
+    md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
     md += _difference_notes(main)
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
     return md
+
+
+def _paper_only_rows(families: list[str], shown: set[str]) -> list[str]:
+    """The paper's rows of methods these runs lack, marked as the paper's: SimBelief (Table 6, an online
+    method, never run here) and any Table 2 baseline not registered in this library."""
+    registered = {cls.paper_name for cls in METHODS.values()}
+    cells: dict[tuple, dict] = {}
+    for r in table2_returns():
+        if r["method"] not in registered:
+            cells.setdefault((r["family"], r["method"], "not implemented in tcmrl yet"), {})[r["split"]] = r
+    for r in table6_simbelief():
+        why = "online meta-RL, not run here (BASELINES.md §9)"
+        cells.setdefault((r["family"], r["method"], why), {})[r["split"]] = r
+    out = []
+    for family in families:
+        for (fam, method, why), by_split in sorted(cells.items()):
+            if fam == paper_family(family) and method not in shown:
+                cell = {k: (v["mean"], v["ci95"]) for k, v in by_split.items()}
+                out.append(f"| {family} | {method} (paper-reported only: {why}) | | | | {pf(cell.get('ood'))} | "
+                           f"| {pf(cell.get('id'))} | | |")
+    if out:
+        return ["", "Paper-reported rows of methods not run here:", "", "| family | method | | | | OOD (paper) | "
+                "| ID (paper) | | |", "|---|---|---|---|---|---|---|---|---|---|", *out]
+    return out
 
 
 def method_tables_section(ctx: ReportContext) -> list[str]:

@@ -20,6 +20,8 @@ sweeps and the report, which never name a method):
 ``swept_fields``          (optional) method fields the report tabulates when runs differ in them
                           (TCMRL: ``K``, Table 4): {field: (title, paper_cells_fn or None)}
 ``in_quickstart``         whether ``tcmrl quickstart`` trains it
+``no_result_families``    (optional) {family: why}: families where the method cannot run faithfully; the
+                          report prints the reason in its cells instead of a number (ANOLE: shared rewards)
 
 Hooks with defaults (override where the method needs them; BASELINES.md §1 numbers them E1-E10):
 
@@ -27,6 +29,8 @@ Hooks with defaults (override where the method needs them; BASELINES.md §1 numb
 ``aggregate(c_t, mask, dims)`` (E2) per-transition contexts -> one context; default the masked mean
 ``private_parameters()``       (E6) parameters the method trains itself, left out of the main optimiser
 ``extra_state()`` / ``load_extra_state(st)`` (E6) the state of those optimisers, saved in the checkpoint
+``rl_context(batch)``          (E7) the context the actor-critic trains on, and whether L_Q trains it
+                               (default: the task context, detached: the RL losses never train the encoder)
 ``test_strategy()``            (E8) how meta-testing picks its contexts (default: Algorithm 2)
 """
 
@@ -108,6 +112,7 @@ class ContextMethod(nn.Module):
     paper_ablations = None
     swept_fields: dict[str, tuple] = {}
     in_quickstart = False
+    no_result_families: dict[str, str] = {}
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""
@@ -164,6 +169,12 @@ class ContextMethod(nn.Module):
         """(E2) The context of a set of transitions: the masked mean of their c^t over ``dims`` (Eq. 1)."""
         m = mask.unsqueeze(-1).to(c_t.dtype)
         return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)
+
+    def rl_context(self, batch: ContextBatch) -> tuple[torch.Tensor, bool]:
+        """(E7) (B, z) contexts of the RL batch's tasks, and ``grad_to_q``: whether L_Q's gradient reaches them
+        (V, pi and the dual critic always see them detached). Called after ``loss``'s backward: a context that
+        shares ``loss``'s graph must be recomputed here."""
+        return batch.c_task, False
 
     def test_strategy(self):
         """(E8) How meta-testing chooses contexts (``evaluation.TestStrategy``; default: Algorithm 2)."""

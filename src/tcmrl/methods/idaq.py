@@ -74,7 +74,7 @@ class IDAQStrategy(TestStrategy):
             return pick
         return self.kept_sum / self.kept_count.clamp(min=1)
 
-    def end_episode(self, e: int, returns, episode_context, used) -> None:
+    def end_episode(self, e: int, returns, episode_context, used, traj=None) -> None:
         # (the kept context is a mean of episode contexts, each episode weighing the same: episodes are
         # one horizon long except after an early termination)
         better_np = returns > self.best

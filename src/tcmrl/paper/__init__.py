@@ -25,6 +25,11 @@ def table2_returns() -> list[dict]:
     return [{**r, "mean": float(r["mean"]), "ci95": float(r["ci95"])} for r in _rows("table2-returns.csv")]
 
 
+def table6_simbelief() -> list[dict]:
+    """SimBelief's rows (Table 6; an online method, reported here as the paper's numbers only): as Table 2's."""
+    return [{**r, "mean": float(r["mean"]), "ci95": float(r["ci95"])} for r in _rows("table6-simbelief.csv")]
+
+
 def _cells(name: str, column: str, cast=str) -> dict[tuple, tuple[float, float]]:
     """(family, split, cast(column)) -> (mean, ci95) from one of the per-variant tables."""
     return {(r["family"], r["split"], cast(r[column])): (float(r["mean"]), float(r["ci95"])) for r in _rows(name)}

@@ -68,14 +68,15 @@ class ActorCritic(nn.Module):
         return self.pi(sc, deterministic, generator)[0]
 
     def losses(self, sc, a, r, sc2, terminated, cfg, brac: bool, generator=None,
-               pi_out=None) -> tuple[torch.Tensor, dict]:
+               pi_out=None, sc_q=None) -> tuple[torch.Tensor, dict]:
         """Sum of L_Q, L_V and L_pi (each network receives only its own gradient); ``sc = [s, c]``.
 
         ``pi_out``: a policy sample ``self.pi(sc)`` already drawn this step (shared with the dual critic).
+        ``sc_q``: ``[s, c]`` with a live c for L_Q alone (BASELINES.md E7: the critic trains the context).
         """
         with torch.no_grad():
             y = cfg.reward_scale * r + cfg.gamma * (1.0 - terminated) * self.vf_target(sc2).squeeze(-1)
-        q_data = self.q(sc, a)
+        q_data = self.q(sc if sc_q is None else sc_q, a)
         loss_q = ((q_data - y) ** 2).mean(-1).sum()
 
         a_pi, logp, mean, log_std = pi_out if pi_out is not None else self.pi(sc, generator=generator)
@@ -190,13 +191,19 @@ class BRACSAC:
     def optimisers(self) -> dict:
         return {"opt_dual": self.opt_dual, "opt_alpha": self.opt_alpha}
 
-    def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator) -> tuple[torch.Tensor, dict]:
-        """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z)."""
+    def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
+               grad_to_q: bool = False) -> tuple[torch.Tensor, dict]:
+        """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z).
+
+        The RL losses never train the context, unless ``grad_to_q`` (E7: the method's ``rl_context``): then
+        L_Q alone sees it live (CORRO's attention, ANOLE's embedding table), V, pi and D detached."""
         cfg, ac = self.cfg, self.ac
         B, n = rl["obs"].shape[:2]
-        c_rl = c_task.detach()[:, None, :].expand(B, n, c_task.shape[-1])  # the RL losses never train e
+        c_live = c_task[:, None, :].expand(B, n, c_task.shape[-1])
+        c_rl = c_live.detach()
         flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
         sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
+        sc_q = flat(torch.cat([rl["obs"], c_live], -1)) if grad_to_q else None
         a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
         logs, pi_out = {}, None
         self._div = None
@@ -207,7 +214,7 @@ class BRACSAC:
                 a_shared = pi_out[0].detach()
             self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=a_shared)
             logs["divergence"] = self._div
-        loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out)
+        loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out, sc_q)
         logs.update(rl_logs)
         return loss, logs
 
