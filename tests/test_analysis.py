@@ -336,3 +336,20 @@ def test_iqm_and_probability_of_improvement_against_loops():
     loop = sum((a > b) + 0.5 * (a == b) for a in x for b in y) / (len(x) * len(y))
     assert probability_of_improvement(x, y) == pytest.approx(loop)
     assert probability_of_improvement([1.0], [0.0]) == 1.0 and probability_of_improvement([1.0], [1.0]) == 0.5
+
+
+def test_report_adds_the_best_of_corros_negative_generators(tmp_path):
+    from dataclasses import asdict
+
+    from tcmrl.analysis.report import _method_tables
+    from tcmrl.config import make_train_config
+
+    runs = []
+    for variant, ood in (("full", [-6.0, -6.5]), ("rr", [-5.0, -5.5])):
+        cfg = make_train_config("point-robot", "corro", variant=variant)
+        for x in ood:
+            runs.append({"cfg": asdict(cfg), "config": cfg, "variant": variant, "default_swept": True, "swept": {},
+                         "res": {"ood": {"return": x}, "id": {"return": x + 1}}})
+    md = "\n".join(_method_tables(runs, str(tmp_path)))
+    assert "## Ablations of CORRO" in md and "| point-robot | rr | 2 |" in md
+    assert "| point-robot | best of full, rr: rr | 2 | -5.25" in md

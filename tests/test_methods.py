@@ -544,3 +544,87 @@ def test_anole_the_critic_trains_the_embedding_table_and_nothing_else_does(data_
     assert all(torch.equal(a, b) for a, b in zip(enc0, tr.encoder.parameters()))  # no encoder in ANOLE
     cfg = make_train_config("point-robot", "anole")
     assert cfg.latent == 5 and cfg.m.n_queries == 10 and cfg.m.noise == 0.2
+
+
+# -- CORRO (BASELINES.md §3) ---------------------------------------------------------------------------
+
+
+def test_corro_unit_cases():
+    from tcmrl.methods.corro import info_nce
+
+    q = torch.tensor([[1.0, 0.0]])
+    neg = torch.tensor([[[0.0, 1.0]] * 16])
+    assert info_nce(q, q, neg, 0.1).item() == pytest.approx(math.log(1 + 16 * math.exp(-10)), rel=1e-4)  # 7.26e-4
+    cfg = make_train_config("point-robot", "corro", variant="rr")
+    m = get_method("corro")(cfg, 2, 2)
+    t = {"obs": torch.randn(4000, 2), "act": torch.randn(4000, 2), "ctx_rew": torch.randn(4000, 1),
+         "next_obs": torch.randn(4000, 2)}
+    neg = m.negatives(t, 16, torch.Generator().manual_seed(0))
+    assert torch.equal(neg["next_obs"], t["next_obs"][:, None].expand(4000, 16, 2))  # RR keeps s'
+    d = neg["ctx_rew"] - t["ctx_rew"][:, None]
+    assert abs(d.mean().item()) < 0.01 and d.std().item() == pytest.approx(0.5, rel=0.02)
+    # equal attention scores give the (masked) mean; nothing collected gives zeros
+    with torch.no_grad():
+        m.attn.weight.zero_()
+    c = torch.randn(3, 2, 7, cfg.latent)
+    mask = torch.rand(3, 2, 7) < 0.7
+    mask[:, :, 0] = True
+    mean = get_method("focal").aggregate(c, mask, (1, 2))
+    assert torch.allclose(m.aggregate(c, mask, (1, 2)), mean, atol=1e-6)
+    assert torch.equal(m.aggregate(c[:, :, :0], mask[:, :, :0], 2), torch.zeros(3, 2, cfg.latent))
+
+
+def test_corro_pretrains_then_freezes_the_encoder_and_the_critic_trains_the_attention(data_file, tmp_path):
+    run = str(tmp_path / "c")
+    tr = Trainer(_cfg(data_file, "corro", steps=5, cvae_steps=30, contrastive_steps=30), run)
+    enc0 = [p.detach().clone() for p in tr.encoder.parameters()]
+    summary = tr.fit(progress=False)
+    assert summary["pretrain_steps"] == 60 and summary["pretrain_time_s"] > 0
+    lines = [json.loads(x) for x in open(os.path.join(run, "pretrain_metrics.jsonl"))]
+    assert {"pretrain/loss_cvae", "pretrain/L_CORRO"} <= {k for x in lines for k in x}
+    assert not all(torch.equal(a, b) for a, b in zip(enc0, tr.encoder.parameters()))  # pretraining moved it
+    tr = Trainer(_cfg(data_file, "corro", steps=8, cvae_steps=30, contrastive_steps=30), run, resume=True)
+    enc1 = [p.detach().clone() for p in tr.encoder.parameters()]
+    attn0 = tr.method.attn.weight.detach().clone()
+    tr.fit(progress=False)
+    assert all(torch.equal(a, b) for a, b in zip(enc1, tr.encoder.parameters()))  # frozen during RL
+    assert all(p.grad is None for p in tr.encoder.parameters())
+    assert tr.method.attn.weight.grad is not None and not torch.equal(attn0, tr.method.attn.weight)
+    # only L_Q reaches (w, b): with the critic's loss scaled to zero, their gradient vanishes
+    tr2 = Trainer(_cfg(data_file, "corro", steps=1), str(tmp_path / "c2"))
+    tr2.cfg.reward_scale = 0.0
+    for mod in (tr2.ac.qf, tr2.ac.vf_target):
+        for p in mod.parameters():
+            p.data.zero_()
+    tr2.train_step()
+    tr2.release()
+    assert tr2.method.attn.weight.grad.abs().max().item() == 0.0
+
+
+def test_corro_pretraining_interrupted_resumes_bit_identically(data_file, tmp_path, monkeypatch):
+    cfg = lambda: _cfg(data_file, "corro", steps=4, cvae_steps=30, contrastive_steps=30,  # noqa: E731
+                       pretrain_checkpoint_every=10)
+    full = Trainer(cfg(), str(tmp_path / "full"))
+    full.fit(progress=False)
+    part = Trainer(cfg(), str(tmp_path / "part"))
+    calls = {"n": 0}
+    real = Trainer.save_checkpoint
+
+    def crash_after_two(self):
+        real(self)
+        calls["n"] += 1
+        if calls["n"] == 2:  # inside the CVAE phase, at its step 20
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(Trainer, "save_checkpoint", crash_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        part.fit(progress=False)
+    monkeypatch.setattr(Trainer, "save_checkpoint", real)
+    resumed = Trainer(cfg(), str(tmp_path / "part"), resume=True)
+    assert resumed.method.pretrain_steps() == 20
+    resumed.fit(progress=False)
+    for name, mod in full.agent.modules().items():
+        for (k, v), w in zip(mod.state_dict().items(), resumed.agent.modules()[name].state_dict().values()):
+            assert torch.equal(v, w), (name, k)
+    steps = [json.loads(x)["step"] for x in open(tmp_path / "part" / "pretrain_metrics.jsonl")]
+    assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice after the resume

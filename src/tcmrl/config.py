@@ -22,7 +22,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "matmul_precision": MATMUL_PRECISIONS,
     "alpha_optim": ("sgd", "adam"),
     "divergence": ("kl", "kl-exp"),
-    "enc_out": ("tanh", "linear"),
+    "enc_out": ("tanh", "linear", "l2"),
     "enc_noise": ("none", "learned_var"),
     "backbone": ("brac_sac",),
 }
@@ -147,7 +147,8 @@ PRESETS: dict[str, dict] = {
                   eval_every=0, log_every=250, checkpoint_every=500),
     "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, enc_hidden=0, enc_layers=0, cm_anchor=8,
                  eval_every=0,
-                 log_every=10, checkpoint_every=50),
+                 log_every=10, checkpoint_every=50, cvae_steps=20, contrastive_steps=20,
+                 pretrain_checkpoint_every=10),
 }
 
 

@@ -117,17 +117,18 @@ class ContextEncoder(nn.Module):
     """e(h^t): one MLP applied to every transition h^t = (s, a, r, s'), giving c^t (paper Eq. 1).
 
     ``out="tanh"`` bounds every c^t to (-1, 1)^z, as every code base of the lineage does (SPEC §7);
-    "linear" leaves it free. ``noise="learned_var"`` (UNICORN, BASELINES.md E1): with a ``generator``,
-    c^t = out(mu + sigma * eps), sigma^2 = clamp(exp(l), 0.1, 10), one learned l per latent dim (init 0);
-    without one (contexts for acting), eps = 0. Sets of transitions are aggregated by the method
+    "linear" leaves it free; "l2" puts it on the unit sphere (CORRO). ``noise="learned_var"`` (UNICORN,
+    BASELINES.md E1): with a ``generator``, c^t = out(mu + sigma * eps), sigma^2 = clamp(exp(l), 0.1, 10),
+    one learned l per latent dim (init 0); without one (contexts for acting), eps = 0. Sets of transitions
+    are aggregated by the method
     (``ContextMethod.aggregate``; ``tcmrl.context``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh",
                  noise: str = "none"):
         super().__init__()
-        if out not in ("tanh", "linear"):
-            raise ValueError(f"encoder output must be 'tanh' or 'linear', got {out!r}")
+        if out not in ("tanh", "linear", "l2"):
+            raise ValueError(f"encoder output must be 'tanh', 'linear' or 'l2', got {out!r}")
         if noise not in ("none", "learned_var"):
             raise ValueError(f"encoder noise must be 'none' or 'learned_var', got {noise!r}")
         self.out, self.noise = out, noise
@@ -151,4 +152,6 @@ class ContextEncoder(nn.Module):
         c = self.net(torch.cat([obs, act, rew, next_obs], -1))
         if self.noise == "learned_var" and generator is not None:
             c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator, device=c.device)
+        if self.out == "l2":  # on the unit sphere (CORRO's transition encoder)
+            return torch.nn.functional.normalize(c, dim=-1)
         return torch.tanh(c) if self.out == "tanh" else c

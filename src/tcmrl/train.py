@@ -36,8 +36,8 @@ from tcmrl.device import make_generator, resolve_device
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError
 from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir, write_json
-from tcmrl.loggers import make_loggers
-from tcmrl.methods import ContextBatch, get_method
+from tcmrl.loggers import JsonlLogger, Loggers, TensorBoardLogger, make_loggers
+from tcmrl.methods import ContextBatch, TrainView, get_method
 from tcmrl.nets import bf16_matmul_supported, matmul_precision
 from tcmrl.optim import Adam
 from tcmrl.progress import progress_bar
@@ -186,7 +186,7 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = make_generator(self.device, cfg.seed)
         self.step = 0
-        self.train_time = 0.0
+        self.train_time = self.pretrain_time = 0.0
         if read_only and not resume:
             raise ValueError("read_only needs resume")
         self._lock = None
@@ -238,7 +238,7 @@ class Trainer:
         c_t, c_seq = infer(self.encoder, self.method, ctx, mask, 2, gen)
         c_task = self.method.aggregate(c_t, mask, (1, 2))
         return ContextBatch(c_t, mask, c_seq, ctx, rl, self.rng if rng is None else rng, gen, c_task=c_task,
-                            task_rows=rows, step=self.step)
+                            task_rows=rows, step=self.step, encoder=self.encoder)
 
     def train_step(self, sync: bool = True) -> dict:
         """One gradient step; its logs as floats, or (``sync=False``, as ``fit`` and the benchmark call it) as
@@ -255,7 +255,8 @@ class Trainer:
         # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
         # before the RL graph is built (lower peak memory).
         self.opt.zero_grad(set_to_none=True)
-        method_loss.backward()
+        if method_loss.requires_grad:  # (a method whose encoder is frozen after pretraining has no loss here)
+            method_loss.backward()
         c_rl, grad_to_q = self.method.rl_context(batch)  # (E7) default: c_task, detached
         rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q)
         rl_loss.backward()
@@ -272,7 +273,8 @@ class Trainer:
 
     # -- checkpoints ----------------------------------------------------------------------------
     def state(self) -> dict:
-        st = {"step": self.step, "train_time": self.train_time, **{k: m.state_dict() for k, m in
+        st = {"step": self.step, "train_time": self.train_time, "pretrain_time": self.pretrain_time,
+              **{k: m.state_dict() for k, m in
                                                                     self.agent.modules().items()},
               "opt": self.opt.state_dict(), **{k: o.state_dict() for k, o in self.backbone.optimisers().items()},
               "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state(),
@@ -312,6 +314,32 @@ class Trainer:
             raise ConfigError(f"{os.path.join(self.run_dir, CHECKPOINT)}: cannot load checkpoint "
                               f"({type(e).__name__}: {e})") from None
         self.step, self.train_time = int(st["step"]), float(st["train_time"])
+        self.pretrain_time = float(st.get("pretrain_time", 0.0))
+
+    # -- pretraining (E4) ---------------------------------------------------------------------------
+    def _pretrain(self, progress: bool) -> None:
+        """The method's phase before RL step 0, checkpointed as it goes: its progress is in the method's
+        state, so an interrupted pretraining resumes where it stopped, bit for bit. Its metrics have their
+        own step axis: ``pretrain_metrics.jsonl`` and TensorBoard ``tb/pretrain``."""
+        done = self.method.pretrain_steps()
+        plog = Loggers([JsonlLogger(os.path.join(self.run_dir, "pretrain_metrics.jsonl"), purge_after=done),
+                        TensorBoardLogger(os.path.join(self.run_dir, "tb", "pretrain"), purge_after=done)])
+        t_last = [time.perf_counter()]
+
+        def checkpoint() -> None:
+            now = time.perf_counter()
+            self.pretrain_time += now - t_last[0]
+            t_last[0] = now
+            self.save_checkpoint()
+
+        view = TrainView(self.data, self.encoder, self.rng, self.gen, plog.log, checkpoint, self.cfg.log_every,
+                         progress)
+        try:
+            with matmul_precision(self.cfg.matmul_precision):
+                self.method.pretrain(view)
+        finally:
+            plog.close()
+        checkpoint()
 
     # -- the loop ---------------------------------------------------------------------------------
     def evaluate(self, split: str = "test", seed: int = 0) -> dict:
@@ -331,11 +359,14 @@ class Trainer:
                            config=json.loads(cfg.to_json()))
         if self.step == 0:
             log.text("config", "```json\n" + cfg.to_json() + "\n```")
-        bar = progress_bar(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}", unit="step",
-                           disable=not progress)
-        acc: dict[str, list] = {}
-        t_last, s_last = time.perf_counter(), self.step
+        bar = None
         try:
+            if self.method.needs_pretraining():
+                self._pretrain(progress)
+            bar = progress_bar(total=cfg.steps, initial=self.step, desc=f"train {cfg.method}/{cfg.family}",
+                               unit="step", disable=not progress)
+            acc: dict[str, list] = {}
+            t_last, s_last = time.perf_counter(), self.step
             while self.step < end:
                 t0 = time.perf_counter()
                 logs = self.train_step(sync=False)
@@ -357,13 +388,16 @@ class Trainer:
                 if self.step % cfg.checkpoint_every == 0 or self.step == end:
                     self.save_checkpoint()
         finally:
-            bar.close()
+            if bar is not None:
+                bar.close()
             log.close()
             self.release()
         summary = {"step": self.step, "train_time_s": self.train_time,
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
                    "peak_rss_gib_this_process": peak_rss_gib(),
                    "torch_threads": torch.get_num_threads(), "device": str(self.device)}
+        if self.method.pretrain_steps():
+            summary.update(pretrain_steps=self.method.pretrain_steps(), pretrain_time_s=self.pretrain_time)
         if self.device.type == "cuda":
             summary["peak_gpu_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2 ** 30
         write_json(os.path.join(self.run_dir, "train_summary.json"), summary, sort_keys=True)

@@ -276,10 +276,30 @@ def _method_tables(runs: list[dict], out_dir: str) -> list[str]:
                 p_ood, p_id = (paper_cells.get((paper_family(family), t, v)) for t in ("ood", "id"))
                 md.append(f"| {family} | {v} | {len(rs)} | {fmt(*ood)} | {pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
                 rows.append([family, v, len(rs), ood[0], ood[1], id_[0], id_[1]])
+            if key == "variant" and cls.best_of_variants:
+                md += _best_of_variants_rows(cls, groups)
             md += _difference_notes(groups)
             _write_csv(os.path.join(out_dir, f"{method}-{key}.csv"), ["family", key, "seeds", "ood_mean",
                                                                       "ood_ci95", "id_mean", "id_ci95"], rows)
     return md
+
+
+def _best_of_variants_rows(cls, groups: dict) -> list[str]:
+    """The method's row as the paper reports it: per family, the variant (of ``best_of_variants``) with the
+    higher mean OOD return (CORRO: the better of its CVAE and RR negatives), beside the paper's Table 2 cell."""
+    paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
+    out = []
+    for family in sorted({f for f, _ in groups}):
+        have = {v: rs for (f, v), rs in groups.items() if f == family and v in cls.best_of_variants}
+        if len(have) < 2:
+            continue
+        best = max(have, key=lambda v: np.mean([r["res"]["ood"]["return"] for r in have[v]]))
+        rs = have[best]
+        ood, id_ = (mean_ci([r["res"][t]["return"] for r in rs]) for t in ("ood", "id"))
+        p_ood, p_id = (paper.get((paper_family(family), t, cls.paper_name)) for t in ("ood", "id"))
+        out.append(f"| {family} | best of {', '.join(cls.best_of_variants)}: {best} | {len(rs)} | {fmt(*ood)} | "
+                   f"{pf(p_ood)} | {fmt(*id_)} | {pf(p_id)} |")
+    return out
 
 
 @dataclass

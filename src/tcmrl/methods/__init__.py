@@ -5,11 +5,11 @@ named outside this package. ``FLAGSHIP`` is the paper's method, ``REFERENCE`` th
 benchmarked against (``tcmrl bench overhead``).
 """
 
-from tcmrl.methods import anole, csro, ertrl, focal, idaq, tcmrl, unicorn  # noqa: F401  (registers each)
-from tcmrl.methods.base import DEFAULT_METHOD, METHODS, ContextBatch, ContextMethod, get_method, register
+from tcmrl.methods import anole, corro, csro, ertrl, focal, idaq, tcmrl, unicorn  # noqa: F401  (registers each)
+from tcmrl.methods.base import DEFAULT_METHOD, METHODS, ContextBatch, ContextMethod, TrainView, get_method, register
 
 FLAGSHIP = DEFAULT_METHOD
 REFERENCE = focal.FOCAL.name
 
-__all__ = ["DEFAULT_METHOD", "FLAGSHIP", "METHODS", "REFERENCE", "ContextBatch", "ContextMethod", "get_method",
-           "register"]
+__all__ = ["DEFAULT_METHOD", "FLAGSHIP", "METHODS", "REFERENCE", "ContextBatch", "ContextMethod", "TrainView",
+           "get_method", "register"]

@@ -20,6 +20,8 @@ sweeps and the report, which never name a method):
 ``swept_fields``          (optional) method fields the report tabulates when runs differ in them
                           (TCMRL: ``K``, Table 4): {field: (title, paper_cells_fn or None)}
 ``in_quickstart``         whether ``tcmrl quickstart`` trains it
+``best_of_variants``      (optional) variants whose best (by mean OOD return) the report adds as a row
+                          (CORRO: the paper reports the better of its two negative generators)
 ``no_result_families``    (optional) {family: why}: families where the method cannot run faithfully; the
                           report prints the reason in its cells instead of a number (ANOLE: shared rewards)
 
@@ -29,6 +31,10 @@ Hooks with defaults (override where the method needs them; BASELINES.md §1 numb
 ``aggregate(c_t, mask, dims)`` (E2) per-transition contexts -> one context; default the masked mean
 ``private_parameters()``       (E6) parameters the method trains itself, left out of the main optimiser
 ``extra_state()`` / ``load_extra_state(st)`` (E6) the state of those optimisers, saved in the checkpoint
+``needs_pretraining()`` / ``pretrain(view)`` (E4) a phase before RL step 0 (``TrainView``); its progress
+                               lives in the method's buffers and ``extra_state``, so a run interrupted
+                               inside it resumes there (``view.checkpoint()``), and a finished one skips it
+``pretrain_steps()``           steps done in that phase (``train_summary.json``: pretrain_steps, pretrain_time_s)
 ``rl_context(batch)``          (E7) the context the actor-critic trains on, and whether L_Q trains it
                                (default: the task context, detached: the RL losses never train the encoder)
 ``test_strategy()``            (E8) how meta-testing picks its contexts (default: Algorithm 2)
@@ -89,12 +95,30 @@ class ContextBatch:
     task_rows: np.ndarray | None = None  # (B,) (E3) each task's row in the training TaskData
     step: int = 0  # (E3) the gradient step this batch is for
     train: bool = True  # False (landscape, diagnostics): the loss only, no steps of the method's own optimisers
+    encoder: nn.Module | None = None  # the context encoder, for methods that encode more (CORRO's negatives)
 
     @property
     def labels(self) -> torch.Tensor:
         """Task label (row in the meta-batch) of each flattened sequence context, shape (B*J,)."""
         b, j = self.c_seq.shape[:2]
         return torch.arange(b, device=self.c_seq.device).repeat_interleave(j)
+
+
+@dataclass
+class TrainView:
+    """What a method's pretraining (E4) may use: the training tasks' data, the encoder, the run's random
+    streams (checkpointed: a resumed pretraining continues them), a logger of pretraining metrics
+    (``log(step, metrics)``, its own step axis: ``pretrain_metrics.jsonl`` and TensorBoard ``pretrain/``) and
+    ``checkpoint()``, which saves a resumable checkpoint now."""
+
+    data: object  # tcmrl.data.TaskData of the training tasks
+    encoder: nn.Module
+    rng: np.random.Generator
+    generator: torch.Generator
+    log: object
+    checkpoint: object
+    log_every: int = 100
+    progress: bool = False  # show a progress bar (tcmrl.progress.progress_bar)
 
 
 @dataclass
@@ -113,6 +137,7 @@ class ContextMethod(nn.Module):
     swept_fields: dict[str, tuple] = {}
     in_quickstart = False
     no_result_families: dict[str, str] = {}
+    best_of_variants: tuple[str, ...] = ()
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""
@@ -169,6 +194,16 @@ class ContextMethod(nn.Module):
         """(E2) The context of a set of transitions: the masked mean of their c^t over ``dims`` (Eq. 1)."""
         m = mask.unsqueeze(-1).to(c_t.dtype)
         return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)
+
+    def needs_pretraining(self) -> bool:
+        """(E4) Whether ``pretrain`` still has work before RL step 0."""
+        return False
+
+    def pretrain(self, view: TrainView) -> None:
+        """(E4) The phase before RL (CORRO: the CVAE, then the contrastive encoder)."""
+
+    def pretrain_steps(self) -> int:
+        return 0
 
     def rl_context(self, batch: ContextBatch) -> tuple[torch.Tensor, bool]:
         """(E7) (B, z) contexts of the RL batch's tasks, and ``grad_to_q``: whether L_Q's gradient reaches them
