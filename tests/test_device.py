@@ -62,15 +62,16 @@ class _SyncRecorder(TorchFunctionMode):
         return func(*args, **(kwargs or {}))
 
 
-@pytest.mark.parametrize("method", sorted(METHODS))
-def test_a_training_step_never_waits_for_the_device(method, data_file, tmp_path):
-    """Every registered method's step (backbone with BRAC included) reads nothing back to the host: its logs
-    stay 0-dim tensors until ``fit`` logs them, once per ``log_every`` steps."""
-    tr = Trainer(_cfg(data_file, method, brac=True), str(tmp_path / "r"))
+@pytest.mark.parametrize("method,variant", [(m, "full") for m in sorted(METHODS)] + [("gentle", "faithful")])
+def test_a_training_step_never_waits_for_the_device(method, variant, data_file, tmp_path):
+    """Every registered method's step (both backbones: BRAC-SAC with BRAC on, and TD3+BC) reads nothing back to
+    the host: its logs stay 0-dim tensors until ``fit`` logs them, once per ``log_every`` steps."""
+    tr = Trainer(_cfg(data_file, method, brac=True, variant=variant), str(tmp_path / "r"))
     tr.train_step(sync=False)  # the first step builds the optimisers' states
     rec = _SyncRecorder()
     with rec:
         logs = tr.train_step(sync=False)
+        logs.update(tr.train_step(sync=False))  # (TD3+BC: its actor steps every second step)
     tr.release()
     assert rec.calls == [], f"{method}: {sorted(set(rec.calls))} inside a training step"
     assert all(isinstance(v, (torch.Tensor, float, int)) for v in logs.values())

@@ -628,3 +628,71 @@ def test_corro_pretraining_interrupted_resumes_bit_identically(data_file, tmp_pa
             assert torch.equal(v, w), (name, k)
     steps = [json.loads(x)["step"] for x in open(tmp_path / "part" / "pretrain_metrics.jsonl")]
     assert steps == sorted(steps) and len(steps) == len(set(steps))  # no step logged twice after the resume
+
+
+# -- GENTLE (BASELINES.md §5) and the TD3+BC backbone --------------------------------------------------
+
+
+def test_gentle_unit_cases():
+    from types import SimpleNamespace
+
+    from tcmrl.methods.gentle import other_tasks
+    from tcmrl.rl.td3bc import td3bc_actor_loss
+
+    cfg = make_train_config("point-robot", "gentle", preset="tiny")
+    m = get_method("gentle")(cfg, 2, 2)
+    M = m.cfg.n_members
+    # members that output constants relabel to their mean: (r, Δs) = c_m, so s' = s + mean_m c_m
+    with torch.no_grad():
+        m.dynamics.weights[-1].zero_()
+        consts = torch.randn(m.n_train * M, 1, 3)
+        m.dynamics.biases[-1].copy_(consts)
+    s, a = torch.randn(2, 5, 2), torch.randn(2, 5, 2)
+    r, s2 = m.dynamics.relabel(np.array([3, 7]), s, a)
+    want = consts.view(m.n_train, M, 3)[[3, 7]].mean(1)  # (2, 3)
+    assert torch.allclose(r, want[:, None, :1].expand(2, 5, 1), atol=1e-6)
+    assert torch.allclose(s2, s + want[:, None, 1:], atol=1e-6)
+    # the augmentation never gives a task itself, and its n_aug tasks are distinct
+    o = other_tasks(80, 3, np.random.default_rng(0))
+    assert not (o == np.arange(80)[:, None]).any() and all(len(set(row)) == 3 for row in o)
+    # the mix: 13 real and 243 pool rows of 256 (pool rows marked by their observations)
+    m.cfg.ctx_size, m.cfg.real_ratio = 256, 0.95
+    m.pool = {k: torch.full((80 * 10, d), 1e6) for k, d in (("obs", 2), ("act", 2), ("ctx_rew", 1), ("next_obs", 2))}
+    m.pool_count, m.pool_start = np.full(80, 10), np.arange(80) * 10
+    ctx = {k: torch.randn(4, 2, 20, d) for k, d in (("obs", 2), ("act", 2), ("ctx_rew", 1), ("next_obs", 2))}
+    ctx["mask"] = torch.ones(4, 2, 20, dtype=torch.bool)
+    out = m.prepare_context(ctx, np.array([0, 5, 9, 79]), np.random.default_rng(1))
+    assert out["obs"].shape == (4, 1, 256, 2) and out["mask"].all()
+    from_pool = (out["obs"][..., 0] == 1e6).sum(-1)
+    assert (from_pool == 243).all() and m.n_real() == 13
+    # TD3+BC with Q = 4: lambda = 2.5 / 4 = 0.625 and the actor loss -2.5 + MSE
+    a_pi, a_data = torch.rand(10, 2), torch.rand(10, 2)
+    loss, lam = td3bc_actor_loss(torch.full((2, 10), 4.0), a_pi, a_data, 2.5)
+    assert lam.item() == pytest.approx(0.625)
+    assert loss.item() == pytest.approx(-2.5 + ((a_pi - a_data) ** 2).mean().item())
+    # a perfect decoder gives L_GENTLE = 0 (here: zero outputs and a context set of zeros)
+    with torch.no_grad():
+        m.dec[-1].weight.zero_()
+        m.dec[-1].bias.zero_()
+    zero = {k: torch.zeros(3, 1, 8, d) for k, d in (("obs", 2), ("act", 2), ("ctx_rew", 1), ("next_obs", 2))}
+    assert m.loss(SimpleNamespace(ctx=zero, c_task=torch.randn(3, m.latent)))[0].item() == 0.0
+
+
+def test_gentle_pretrains_its_ensembles_and_the_faithful_variant_resumes_on_td3bc(data_file, tmp_path):
+    cfg = lambda steps: _cfg(data_file, "gentle", variant="faithful", steps=steps, checkpoint_every=10,  # noqa: E731
+                             log_every=10)
+    full = Trainer(cfg(20), str(tmp_path / "full"))
+    assert full.cfg.backbone == "td3bc" and type(full.backbone).__name__ == "TD3BC"
+    summary = full.fit(progress=False)
+    assert 1 <= summary["pretrain_steps"] <= full.cfg.m.dyn_max_epochs and bool(full.method.dyn_done)
+    assert full.method.pool is not None and full.method.pool["obs"].shape[0] == 80 * 4 * full.cfg.m.pool_per_task
+    Trainer(cfg(10), str(tmp_path / "part")).fit(progress=False)
+    resumed = Trainer(cfg(20), str(tmp_path / "part"), resume=True)
+    resumed.fit(progress=False)
+    for name, mod in full.agent.modules().items():
+        for (k, v), w in zip(mod.state_dict().items(), resumed.agent.modules()[name].state_dict().values()):
+            assert torch.equal(v, w), (name, k)
+    for k, v in full.backbone.qf_target.state_dict().items():  # TD3+BC's targets are in the checkpoint
+        assert torch.equal(v, resumed.backbone.qf_target.state_dict()[k]), k
+    logs = [json.loads(x) for x in open(tmp_path / "full" / "metrics.jsonl")]
+    assert "bc_lambda" in logs[-1] and "L_rec" in logs[-1]

@@ -24,7 +24,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "divergence": ("kl", "kl-exp"),
     "enc_out": ("tanh", "linear", "l2"),
     "enc_noise": ("none", "learned_var"),
-    "backbone": ("brac_sac",),
+    "backbone": ("brac_sac", "td3bc"),
 }
 
 
@@ -78,6 +78,11 @@ class TrainConfig:
     dual_lr: float = 1e-4
     dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
     train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not
+    # -- TD3+BC (backbone "td3bc", rl/td3bc.py: GENTLE's faithful backbone) ---------------------------
+    policy_delay: int = 2  # actor and target updates every this many steps
+    td3_noise: float = 0.2  # target policy smoothing noise std
+    td3_noise_clip: float = 0.5
+    bc_alpha: float = 2.5  # lambda = bc_alpha / mean |Q|
     # -- meta-testing (Algorithm 2, SPEC §5) -------------------------------------------------
     eval_every: int = 5_000  # gradient steps between evaluations during training (0 = never)
     adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
@@ -148,7 +153,8 @@ PRESETS: dict[str, dict] = {
     "tiny": dict(meta_batch=4, rl_batch=32, hidden=32, n_hidden=2, latent=5, enc_hidden=0, enc_layers=0, cm_anchor=8,
                  eval_every=0,
                  log_every=10, checkpoint_every=50, cvae_steps=20, contrastive_steps=20,
-                 pretrain_checkpoint_every=10),
+                 pretrain_checkpoint_every=10, dyn_hidden=16, dyn_max_epochs=3, pool_per_task=64, ctx_size=32,
+                 refresh_every=10),
 }
 
 
@@ -308,7 +314,7 @@ def check(cfg: TrainConfig) -> None:
             raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")
     if cfg.malloc_mmap_threshold_mib < 0:
         raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
-    for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps"):
+    for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
     for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",

@@ -182,9 +182,11 @@ class Trainer:
         self.opt = Adam([*self.encoder.parameters(), *self.method.main_parameters(), *self.ac.rl_parameters()],
                         cfg.lr)
         self.backbone = BACKBONES[cfg.backbone](self.ac, cfg)
-        self.opt_dual, self.opt_alpha = self.backbone.opt_dual, self.backbone.opt_alpha
+        self.opt_dual, self.opt_alpha = (getattr(self.backbone, k, None) for k in ("opt_dual", "opt_alpha"))
         self.rng = np.random.default_rng(cfg.seed)
         self.gen = make_generator(self.device, cfg.seed)
+        self._step_view = TrainView(self.data, self.encoder, self.rng, self.gen, None, None, cfg.log_every, False,
+                                    self._act)
         self.step = 0
         self.train_time = self.pretrain_time = 0.0
         if read_only and not resume:
@@ -227,6 +229,7 @@ class Trainer:
         w = self.data.sample_windows(rows, cfg.n_ctx_traj * self.concat, cfg.ctx_len or None, self.rng)
         T = self.seq_len * self.concat  # chain `concat` trajectories into one context sequence
         ctx = {k: v.reshape(B, cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
+        ctx = self.method.prepare_context(ctx, rows, self.rng)  # (E5) default: as sampled
         ctx["rows"] = rows
         return rl, ctx
 
@@ -247,7 +250,12 @@ class Trainer:
             logs = self._train_step()
         return host_values(logs) if sync else logs
 
+    def _act(self, obs: torch.Tensor, c: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        sc = torch.cat([obs, c], -1)
+        return self.backbone.target_act(sc) if deterministic else self.ac.act(sc, generator=self.gen)
+
     def _train_step(self) -> dict:
+        self.method.before_step(self.step, self._step_view)  # (E5) periodic work (GENTLE's relabelling)
         batch = self.context_batch(*self.sample())
         method_loss, logs = self.method.loss(batch)
         logs.update(_context_spread(batch.c_seq.detach()))
@@ -278,7 +286,7 @@ class Trainer:
                                                                     self.agent.modules().items()},
               "opt": self.opt.state_dict(), **{k: o.state_dict() for k, o in self.backbone.optimisers().items()},
               "rng": json.dumps(self.rng.bit_generator.state), "gen": self.gen.get_state(),
-              "gen_device": self.device.type}
+              "gen_device": self.device.type, "backbone": self.backbone.state_dict()}
         extra = self.method.extra_state()
         if extra:
             st["method_extra"] = extra
@@ -308,6 +316,7 @@ class Trainer:
             self.opt.load_state_dict(st["opt"])
             for k, o in self.backbone.optimisers().items():
                 o.load_state_dict(st[k])
+            self.backbone.load_state_dict(st.get("backbone", {}))
             self.rng.bit_generator.state = json.loads(st["rng"])
             self._set_generator_state(st)
         except Exception as e:

@@ -76,6 +76,21 @@ class TaskData:
             batch = self._packed_dev[idx]
         return {k: batch[..., sl] for k, sl in self.slices.items()}
 
+    def valid_indices(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every valid transition of every task as rows of ``packed``: (n_tasks, max_n) indices, each task's
+        first ``counts[k]`` valid (in data order), the rest padding; and ``counts`` (n_tasks,)."""
+        j, t = np.arange(self.max_traj), np.arange(self.horizon)
+        valid = (j[None, :, None] < self.counts[:, None, None]) & (t[None, None, :] < self.lengths[:, :, None])
+        flat = ((np.arange(self.n_tasks)[:, None, None] * self.max_traj + j[None, :, None]) * self.horizon
+                + t[None, None, :]).reshape(self.n_tasks, -1)
+        valid = valid.reshape(self.n_tasks, -1)
+        order = np.argsort(~valid, axis=1, kind="stable")
+        return np.take_along_axis(flat, order, 1), valid.sum(1)
+
+    def gather(self, flat_idx: np.ndarray) -> dict[str, torch.Tensor]:
+        """The transitions at rows ``flat_idx`` of ``packed`` (any shape), as tensors on the data's device."""
+        return self._gather(np.asarray(flat_idx, dtype=np.int64))
+
     def sample_transitions(self, rows, n: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
         """``n`` random valid transitions of each task row: dict of (B, n, dim) tensors."""
         rows = np.asarray(rows)[:, None]

@@ -5,7 +5,7 @@ named outside this package. ``FLAGSHIP`` is the paper's method, ``REFERENCE`` th
 benchmarked against (``tcmrl bench overhead``).
 """
 
-from tcmrl.methods import anole, corro, csro, ertrl, focal, idaq, tcmrl, unicorn  # noqa: F401  (registers each)
+from tcmrl.methods import anole, corro, csro, ertrl, focal, gentle, idaq, tcmrl, unicorn  # noqa: F401  (registers each)
 from tcmrl.methods.base import DEFAULT_METHOD, METHODS, ContextBatch, ContextMethod, TrainView, get_method, register
 
 FLAGSHIP = DEFAULT_METHOD

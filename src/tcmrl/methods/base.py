@@ -31,6 +31,8 @@ Hooks with defaults (override where the method needs them; BASELINES.md §1 numb
 ``aggregate(c_t, mask, dims)`` (E2) per-transition contexts -> one context; default the masked mean
 ``private_parameters()``       (E6) parameters the method trains itself, left out of the main optimiser
 ``extra_state()`` / ``load_extra_state(st)`` (E6) the state of those optimisers, saved in the checkpoint
+``prepare_context(ctx, rows, rng)`` / ``before_step(step, view)`` (E5) change the sampled context sequences
+                               before encoding; periodic work with the actor (``view.act``)
 ``needs_pretraining()`` / ``pretrain(view)`` (E4) a phase before RL step 0 (``TrainView``); its progress
                                lives in the method's buffers and ``extra_state``, so a run interrupted
                                inside it resumes there (``view.checkpoint()``), and a finished one skips it
@@ -119,6 +121,7 @@ class TrainView:
     checkpoint: object
     log_every: int = 100
     progress: bool = False  # show a progress bar (tcmrl.progress.progress_bar)
+    act: object = None  # (E5) act(obs, c, deterministic=True): the backbone's (target) policy, no gradient
 
 
 @dataclass
@@ -194,6 +197,14 @@ class ContextMethod(nn.Module):
         """(E2) The context of a set of transitions: the masked mean of their c^t over ``dims`` (Eq. 1)."""
         m = mask.unsqueeze(-1).to(c_t.dtype)
         return (c_t * m).sum(dims) / m.sum(dims).clamp(min=1.0)
+
+    def prepare_context(self, ctx: dict, task_rows: np.ndarray, rng: np.random.Generator) -> dict:
+        """(E5) The sampled context sequences (fields (B, J, T, .) and ``mask``) before encoding; default as
+        they are (GENTLE: mixed with its relabelled transitions)."""
+        return ctx
+
+    def before_step(self, step: int, view: TrainView) -> None:
+        """(E5) Periodic work before gradient step ``step``, with the actor through ``view.act``."""
 
     def needs_pretraining(self) -> bool:
         """(E4) Whether ``pretrain`` still has work before RL step 0."""

@@ -1,13 +1,14 @@
 """The shared offline actor-critic backbone (SAC with BRAC, SPEC §3), by name (``TrainConfig.backbone``).
 
-A backbone is a class with ``losses(rl, c_task, generator) -> (loss, logs)`` (before the main optimiser's
-step), ``after_step(logs)`` (after it) and ``optimisers()`` (its own, saved in the checkpoint), over the
-``ActorCritic`` networks. A second one (GENTLE's TD3+BC, BASELINES.md E9) is a file beside ``brac_sac.py``
-and one entry here.
+A backbone is a class with ``losses(rl, c_task, generator, grad_to_q) -> (loss, logs)`` (before the main
+optimiser's step), ``after_step(logs)`` (after it), ``optimisers()`` (its own) and ``state_dict()`` /
+``load_state_dict()`` (its other state, e.g. target networks), all saved in the checkpoint, over the
+``ActorCritic`` networks. The second one, GENTLE's TD3+BC (BASELINES.md E9), is ``td3bc.py``.
 """
 
 from tcmrl.rl.brac_sac import BRACSAC, ActorCritic
+from tcmrl.rl.td3bc import TD3BC
 
-BACKBONES = {"brac_sac": BRACSAC}
+BACKBONES = {"brac_sac": BRACSAC, "td3bc": TD3BC}
 
-__all__ = ["BACKBONES", "BRACSAC", "ActorCritic"]
+__all__ = ["BACKBONES", "BRACSAC", "TD3BC", "ActorCritic"]

@@ -191,6 +191,17 @@ class BRACSAC:
     def optimisers(self) -> dict:
         return {"opt_dual": self.opt_dual, "opt_alpha": self.opt_alpha}
 
+    def state_dict(self) -> dict:
+        return {}  # (its target V lives in the ActorCritic)
+
+    def load_state_dict(self, st: dict) -> None:
+        pass
+
+    @torch.no_grad()
+    def target_act(self, sc: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of the policy (BRAC-SAC keeps no target policy)."""
+        return self.ac.act(sc, deterministic=True)
+
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
                grad_to_q: bool = False) -> tuple[torch.Tensor, dict]:
         """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z).
