@@ -29,11 +29,15 @@ def test_every_method_trains_and_checkpoints(method, data_file, tmp_path):
     tr = Trainer(_cfg(data_file, method), str(tmp_path / "run"))
     before = {k: v.clone() for k, v in tr.encoder.state_dict().items()}
     logs = tr.train_step()
-    assert all(np.isfinite(v) for v in logs.values())
-    assert any(not torch.equal(before[k], v) for k, v in tr.encoder.state_dict().items())  # encoder learns
-    # every trainable parameter is in an optimiser (the rlkit forks left W out of theirs)
+    assert logs and all(np.isfinite(v) for v in logs.values())
+    learned = any(not torch.equal(before[k], v) for k, v in tr.encoder.state_dict().items())
+    assert learned == tr.method.encoder_trained_by_loss  # the encoder learns from the method's loss, or never
+    # every trainable parameter is in an optimiser (the rlkit forks left W out of theirs); the private modules of
+    # a method that pretrains get theirs in ``pretrain`` (tested with the method)
     own = [o for o in vars(tr.method).values() if hasattr(o, "param_groups")]  # a method's own optimisers (E6)
     in_opt = {id(p) for o in (tr.opt, tr.opt_dual, tr.opt_alpha, *own) for g in o.param_groups for p in g["params"]}
+    if tr.method.needs_pretraining():
+        in_opt |= {id(p) for p in tr.method.private_parameters()}
     for mod in (tr.encoder, tr.method, tr.ac):
         for name, p in mod.named_parameters():
             if p.requires_grad:

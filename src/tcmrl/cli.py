@@ -346,24 +346,21 @@ def _device(text: str) -> str:
     return text
 
 
-def _nonneg_float(text: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        x = -1.0
-    if not (x >= 0 and x < float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
-    return x
+def _float_from(lo: float, strict: bool):
+    """An argparse type: a finite number > ``lo`` (``strict``) or >= ``lo``."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not (v > lo if strict else v >= lo) or v == float("inf"):
+            what = "a positive number" if strict and lo == 0 else f"a number {'>' if strict else '>='} {lo:g}"
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return v
+    return parse
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
-    return v
+_nonneg_float, _positive_float = _float_from(0.0, False), _float_from(0.0, True)
 
 
 def _method_in(argv: list[str] | None) -> str | None:

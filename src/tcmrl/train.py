@@ -114,11 +114,13 @@ def _context_spread(c_seq: torch.Tensor) -> dict[str, torch.Tensor]:
     same = torch.arange(B, device=c_seq.device).repeat_interleave(J)
     same = same[:, None] == same[None, :]
     off = ~torch.eye(B * J, dtype=torch.bool, device=c_seq.device)
-    nan = torch.full((), float("nan"), device=c_seq.device)
     # a masked sum over a known count, not d[mask].mean(): boolean indexing waits on the device for the count
-    intra = (d * (same & off)).sum() / (B * J * (J - 1)) if J > 1 else nan
-    inter = (d * ~same).sum() / (B * J * (B - 1) * J) if B > 1 else nan
-    return {"ctx_dist_intra": intra, "ctx_dist_inter": inter}
+    out = {}
+    if J > 1:  # (one sequence per task, as GENTLE's context sets: no same-task pair)
+        out["ctx_dist_intra"] = (d * (same & off)).sum() / (B * J * (J - 1))
+    if B > 1:
+        out["ctx_dist_inter"] = (d * ~same).sum() / (B * J * (B - 1) * J)
+    return out
 
 
 def _device_of(values) -> torch.device | None:

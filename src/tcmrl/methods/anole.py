@@ -190,6 +190,7 @@ class ANOLEStrategy(TestStrategy):
 class ANOLE(ContextMethod):
     name, paper_name = "anole", "ANOLE"
     Config = ANOLEConfig
+    encoder_trained_by_loss = False  # no transition encoder: the table is the context
     defaults = dict(latent=5)
     no_result_families = {f: "tasks share one reward function: a preference carries no task information"
                           for f in SHARED_REWARD}

@@ -20,6 +20,8 @@ sweeps and the report, which never name a method):
 ``swept_fields``          (optional) method fields the report tabulates when runs differ in them
                           (TCMRL: ``K``, Table 4): {field: (title, paper_cells_fn or None)}
 ``in_quickstart``         whether ``tcmrl quickstart`` trains it
+``encoder_trained_by_loss`` False where the method's RL-phase loss leaves the encoder alone (ANOLE has none;
+                          CORRO's is pretrained, then frozen)
 ``best_of_variants``      (optional) variants whose best (by mean OOD return) the report adds as a row
                           (CORRO: the paper reports the better of its two negative generators)
 ``no_result_families``    (optional) {family: why}: families where the method cannot run faithfully; the
@@ -141,6 +143,7 @@ class ContextMethod(nn.Module):
     in_quickstart = False
     no_result_families: dict[str, str] = {}
     best_of_variants: tuple[str, ...] = ()
+    encoder_trained_by_loss = True
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""

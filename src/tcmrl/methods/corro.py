@@ -95,6 +95,7 @@ class CVAE(nn.Module):
 class CORRO(ContextMethod):
     name, paper_name = "corro", "CORRO"
     Config = CORROConfig
+    encoder_trained_by_loss = False  # trained in pretraining, then frozen
     defaults = dict(enc_out="l2", enc_layers=2, enc_hidden=64, latent=5)
     family_defaults = {
         "hopper-rand-params": dict(latent=40, enc_hidden=128, cvae_latent=64, cvae_hidden=128),

@@ -172,6 +172,18 @@ class ActorCritic(nn.Module):
         polyak_(self.vf_target, self.vf, tau)
 
 
+def rl_inputs(rl: dict, c_task: torch.Tensor, grad_to_q: bool = False):
+    """The RL batch (B, n, .) flattened to B * n rows with each task's context: ``[s, c]``, ``[s', c]`` (c
+    detached), ``[s, c]`` with a live c for L_Q if ``grad_to_q`` (else None), a, r, terminated."""
+    B, n = rl["obs"].shape[:2]
+    c_live = c_task[:, None, :].expand(B, n, c_task.shape[-1])
+    c_rl = c_live.detach()
+    flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
+    sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
+    sc_q = flat(torch.cat([rl["obs"], c_live], -1)) if grad_to_q else None
+    return sc, sc2, sc_q, flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
+
+
 class BRACSAC:
     """The backbone's whole update on one meta-batch (Algorithm 1, steps 4-5), around the main optimiser.
 
@@ -209,13 +221,7 @@ class BRACSAC:
         The RL losses never train the context, unless ``grad_to_q`` (E7: the method's ``rl_context``): then
         L_Q alone sees it live (CORRO's attention, ANOLE's embedding table), V, pi and D detached."""
         cfg, ac = self.cfg, self.ac
-        B, n = rl["obs"].shape[:2]
-        c_live = c_task[:, None, :].expand(B, n, c_task.shape[-1])
-        c_rl = c_live.detach()
-        flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
-        sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
-        sc_q = flat(torch.cat([rl["obs"], c_live], -1)) if grad_to_q else None
-        a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
+        sc, sc2, sc_q, a, r, term = rl_inputs(rl, c_task, grad_to_q)
         logs, pi_out = {}, None
         self._div = None
         if cfg.brac or cfg.train_dual_without_brac:

@@ -19,6 +19,7 @@ import copy
 import torch
 
 from tcmrl.nets import polyak_
+from tcmrl.rl.brac_sac import rl_inputs
 
 
 def td3bc_actor_loss(q_pi: torch.Tensor, a_pi: torch.Tensor, a_data: torch.Tensor, bc_alpha: float):
@@ -58,13 +59,7 @@ class TD3BC:
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
                grad_to_q: bool = False) -> tuple[torch.Tensor, dict]:
         cfg, ac = self.cfg, self.ac
-        B, n = rl["obs"].shape[:2]
-        c_live = c_task[:, None, :].expand(B, n, c_task.shape[-1])
-        c_rl = c_live.detach()
-        flat = lambda x: x.reshape(B * n, -1)  # noqa: E731
-        sc, sc2 = flat(torch.cat([rl["obs"], c_rl], -1)), flat(torch.cat([rl["next_obs"], c_rl], -1))
-        sc_q = flat(torch.cat([rl["obs"], c_live], -1)) if grad_to_q else sc
-        a, r, term = flat(rl["act"]), rl["rew"].reshape(-1), rl["term"].reshape(-1)
+        sc, sc2, sc_q, a, r, term = rl_inputs(rl, c_task, grad_to_q)
         with torch.no_grad():
             a2 = self.target_act(sc2)
             noise = (torch.randn(a2.shape, generator=generator, device=a2.device) * cfg.td3_noise).clamp(
@@ -72,7 +67,7 @@ class TD3BC:
             x2 = torch.cat([sc2, (a2 + noise).clamp(-1.0, 1.0)], -1)
             q2 = self.qf_target(x2.unsqueeze(0).expand(2, *x2.shape)).squeeze(-1).min(0).values
             y = cfg.reward_scale * r + cfg.gamma * (1.0 - term) * q2
-        q_data = ac.q(sc_q, a)
+        q_data = ac.q(sc if sc_q is None else sc_q, a)
         loss = loss_q = ((q_data - y) ** 2).mean(-1).sum()
         self.updates += 1
         self._actor_step = self.updates % cfg.policy_delay == 0
