@@ -480,14 +480,19 @@ def table8_cost_section(ctx: ReportContext) -> list[str]:
     """Table 8: cost per run on this machine."""
     main, md = ctx.main, []
     md += ["", "## Table 8: cost per run (this machine)", "",
-           "| family | method | seeds | train steps/s | train time (s) | test time (s, OOD) | peak RSS (GiB) |",
-           "|---|---|---|---|---|---|---|"]
+           "| family | method | seeds | train steps/s | train time (s) | pretraining (steps, s) | test time (s, OOD) "
+           "| peak RSS (GiB) |",
+           "|---|---|---|---|---|---|---|---|"]
     for (family, method), rs in sorted(main.items()):
         sps = np.mean([r["summary"].get("steps_per_s", np.nan) for r in rs])
         tt = np.mean([r["summary"].get("train_time_s", np.nan) for r in rs])
         et = np.mean([r["res"]["ood"]["test_time_s"] for r in rs])
         mem = np.mean([r["summary"].get("peak_rss_gib_this_process", np.nan) for r in rs])
-        md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {et:.2f} | {mem:.2f} |")
+        pre = "none"  # CORRO and GENTLE pretrain (apart from the RL steps: BASELINES.md rule 3)
+        if any("pretrain_steps" in r["summary"] for r in rs):
+            pre = (f"{np.mean([r['summary'].get('pretrain_steps', 0) for r in rs]):.0f}, "
+                   f"{np.mean([r['summary'].get('pretrain_time_s', 0) for r in rs]):.0f}")
+        md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {pre} | {et:.2f} | {mem:.2f} |")
     return md
 
 
