@@ -328,7 +328,8 @@ def test_weights_and_biases_logger_offline_resumes_into_one_run(data_file, tmp_p
     evaluate_run(run, splits=("test",))
     assert open(os.path.join(run, "wandb_id")).read().strip() == run_id  # the resumed run logs into the same one
     offline = [d for d in os.listdir(os.path.join(run, "wandb")) if d.startswith("offline-run-")]
-    assert offline and all(d.endswith(run_id) for d in offline)
+    # one folder per start (W&B suffixes "-1" to a second start within the same second), all of one run id
+    assert offline and all(d.split("-")[3] == run_id for d in offline)
     assert all(any(f.endswith(".wandb") and os.path.getsize(os.path.join(run, "wandb", d, f)) > 0
                    for f in os.listdir(os.path.join(run, "wandb", d))) for d in offline)
 
