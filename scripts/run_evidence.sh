@@ -6,6 +6,12 @@
 # Half-Cheetah-Vel TCMRL and FOCAL, seed 0, to the paper's 40k steps (resumable: rerun to continue).
 # Lanes G, I, J (session 5, issue 11): CSRO, UNICORN and ER-TRL on Point-Robot, seeds 0-2, 10k steps, bf16
 # (G: all in one lane; I and J: the same split over two cores); lane K: IDAQ. A run directory has one writer.
+# Lanes Q, R, S (session 6): Q = the first seed of IDAQ, CORRO (both negative kinds) and GENTLE; R = what issue 11
+# still lacks (CSRO seed 2, UNICORN and ER-TRL seeds 1-2); S = seeds 1-2 of ANOLE, CORRO (both) and GENTLE.
+# SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
+# linked back), so that
+# editing the checkout while it runs cannot change the code under it (a lane that imports a module lazily
+# after an edit can crash, as one did in session 5).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -25,8 +31,20 @@ case "$lane" in
   J) grids="point-robot-unicorn-s0 point-robot-ertrl-s0 point-robot-unicorn-s1 point-robot-ertrl-s1
             point-robot-unicorn-s2 point-robot-ertrl-s2" ;;
   K) grids="point-robot-idaq-s0 point-robot-idaq-s1 point-robot-idaq-s2" ;;
-  *) echo "lane must be one of A-K" >&2; exit 2 ;;
+  Q) grids="point-robot-corro-rr-s0 point-robot-corro-s0 point-robot-idaq-s0 point-robot-gentle-s0" ;;
+  R) grids="point-robot-csro-s2 point-robot-unicorn-s1 point-robot-ertrl-s1 point-robot-unicorn-s2 point-robot-ertrl-s2" ;;
+  S) grids="point-robot-anole-s1 point-robot-corro-s1 point-robot-corro-rr-s1 point-robot-gentle-s1
+            point-robot-anole-s2 point-robot-corro-s2 point-robot-corro-rr-s2 point-robot-gentle-s2" ;;
+  *) echo "lane must be one of A-K, Q, R, S" >&2; exit 2 ;;
 esac
+if [ "${SNAPSHOT:-0}" = 1 ]; then
+  root=$PWD
+  snap="$(mktemp -d)/tcmrl-lane-$lane"
+  git worktree add -f --detach "$snap" HEAD -q
+  for p in datasets runs logs .venv; do ln -sfn "$root/$p" "$snap/$p"; done
+  cd "$snap"
+  export PYTHONPATH="$snap/src"
+fi
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"
   .venv/bin/tcmrl sweep "grids/$g.json" --workers 1 >> "logs/evidence-$lane.log" 2>&1
