@@ -8,7 +8,9 @@
 # (G: all in one lane; I and J: the same split over two cores); lane K: IDAQ. A run directory has one writer.
 # Lanes Q, R, S (session 6): Q = the first seed of IDAQ, CORRO (both negative kinds) and GENTLE; R = what issue 11
 # still lacks (CSRO seed 2, UNICORN and ER-TRL seeds 1-2); S = seeds 1-2 of ANOLE, CORRO (both) and GENTLE.
-# Lanes T, U (session 7): lane R split over two cores -- T = CSRO seed 2, UNICORN seeds 1-2; U = ER-TRL seeds 1-2.
+# Lanes T, U (session 7): lane R split over two cores -- T = CSRO seed 2, UNICORN seeds 1-2; U = ER-TRL seeds 1-2;
+# V = ER-TRL seed 2 first, then UNICORN seeds 1-2 (ER-TRL runs 0.8-1.2 steps/s here: a 10k run is 2.3-3.3 h, so
+# both ER-TRL seeds are started in one session and finished in the next).
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
 # editing the checkout while it runs cannot change the code under it (a lane that imports a module lazily
@@ -38,7 +40,8 @@ case "$lane" in
             point-robot-anole-s2 point-robot-corro-s2 point-robot-corro-rr-s2 point-robot-gentle-s2" ;;
   T) grids="point-robot-csro-s2 point-robot-unicorn-s1 point-robot-unicorn-s2" ;;
   U) grids="point-robot-ertrl-s1 point-robot-ertrl-s2" ;;
-  *) echo "lane must be one of A-K, Q-U" >&2; exit 2 ;;
+  V) grids="point-robot-ertrl-s2 point-robot-unicorn-s1 point-robot-unicorn-s2" ;;
+  *) echo "lane must be one of A-K, Q-V" >&2; exit 2 ;;
 esac
 if [ "${SNAPSHOT:-0}" = 1 ]; then
   root=$PWD
