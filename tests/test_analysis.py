@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.analysis.report import mean_ci
@@ -231,6 +232,52 @@ def test_sweep_resumes_an_interrupted_trial_with_its_saved_config(tiny_sweep, tm
     assert run_trial(t) == run
     res = json.load(open(os.path.join(run, "eval", "results.json")))
     assert res["step"] == 8 and json.load(open(os.path.join(run, "config.json")))["lr"] == 5e-4
+
+
+def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path, capsys):
+    """``tcmrl sweep --plan``: done / partial at its checkpoint's step / running (lock held) / failed / not
+    started, with the hours left at the run's own rate or its finished siblings' rate; nothing is written."""
+    from tcmrl.cli import main
+    from tcmrl.config import make_train_config
+    from tcmrl.files import RunLock
+    from tcmrl.sweep import load_grid, plan
+    from tcmrl.train import Trainer
+
+    out, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    root = tmp_path / "runs"
+    grid = {"out": str(root), "families": ["point-robot"], "methods": ["focal"], "seeds": [0, 1, 2, 3, 4],
+            "steps": 8, "data": {"point-robot": data}, "overrides": {}}
+    (tmp_path / "g.json").write_text(json.dumps(grid))
+    seed = {k: str(root / "point-robot" / "focal-full" / f"seed{k}") for k in range(5)}
+    cfg = make_train_config("point-robot", "focal", preset="tiny", data=data, steps=8, checkpoint_every=2,
+                            log_every=1, eval_every=0)
+    Trainer(cfg, seed[0]).fit(progress=False)  # trained to 8 but never meta-tested
+    Trainer(cfg, seed[1]).fit(stop_at=4, progress=False)  # interrupted at its step-4 checkpoint
+    Trainer(cfg, seed[2]).fit(stop_at=2, progress=False)
+    os.makedirs(seed[3])
+    with open(os.path.join(seed[3], "error.log"), "w") as fh:  # an earlier sweep's failure
+        fh.write("Traceback: boom")
+    before = {p: os.path.getmtime(p) for p in map(str, root.rglob("*"))}
+    with RunLock(seed[2]):  # a live writer
+        rows = {r["run"]: r for r in plan([load_grid(str(tmp_path / "g.json"))])}
+        assert main(["sweep", "--plan", str(tmp_path / "g.json")]) == 0
+    assert [rows[seed[k]]["state"] for k in range(5)] == ["to evaluate", "partial", "running", "failed",
+                                                          "not started"]
+    assert rows[seed[1]]["step"] == 4 and rows[seed[2]]["note"] == "last checkpoint at step 2"
+    ck = torch.load(os.path.join(seed[1], "checkpoint.pt"), weights_only=True)
+    assert rows[seed[1]]["hours_left"] == pytest.approx(4 * ck["train_time"] / 4 / 3600)
+    sums = [json.load(open(p)) for p in sorted(root.rglob("train_summary.json"))]
+    rate = np.mean([s["train_time_s"] / s["step"] for s in sums])  # the siblings' mean rate
+    assert sums and rows[seed[4]]["hours_left"] == pytest.approx(8 * rate / 3600)
+    text = capsys.readouterr().out
+    assert "0/5 done; 5 to run" in text and f"{seed[1]}  partial" in text
+    assert {p: os.path.getmtime(p) for p in map(str, root.rglob("*"))} == before
+    # the evaluated runs of the tiny sweep show as done; several grids may be listed together
+    tiny = json.loads((out / "grid.json").read_text())
+    assert all(r["state"] == "done" for r in plan([load_grid(str(out / "grid.json"))]))
+    assert main(["sweep", str(out / "grid.json"), str(tmp_path / "g.json")]) == 2  # several grids: --plan only
+    assert "one grid at a time" in capsys.readouterr().err and tiny["steps"] == 6
 
 
 def test_report_names_config_differences_within_a_cell():

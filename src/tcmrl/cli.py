@@ -282,9 +282,14 @@ def cmd_plot(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from tcmrl.sweep import load_grid, sweep
+    from tcmrl.sweep import format_plan, load_grid, plan, sweep
 
-    grid = load_grid(args.grid)
+    if args.plan:
+        print("\n".join(format_plan(plan([load_grid(g) for g in args.grid]))))
+        return 0
+    if len(args.grid) > 1:
+        raise ConfigError("sweep: one grid at a time (several only with --plan)")
+    grid = load_grid(args.grid[0])
     runs = sweep(grid, backend=args.backend, workers=args.workers, say=print, status_every=args.status_every)
     print(f"{len(runs)} trials done; report in {grid['out']}/report/report.md" if runs else "no trial finished")
     for f in runs.failures:
@@ -495,7 +500,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_plot)
 
     sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")
-    sw.add_argument("grid", help="grid file (JSON), see tcmrl.sweep")
+    sw.add_argument("grid", nargs="+", help="grid file (JSON), see tcmrl.sweep; several only with --plan")
+    sw.add_argument("--plan", action="store_true", help="run nothing: list every trial of the grids with its state "
+                    "(done / running / partial at step k / not started) and the core-hours still to run")
     sw.add_argument("--backend", default="local", help="local (process pool) | ray")
     sw.add_argument("--workers", type=NONNEG, default=0, help="parallel trials (default: cores)")
     sw.add_argument("--status-every", type=_nonneg_float, default=60.0, metavar="SECONDS",

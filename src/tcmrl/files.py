@@ -86,6 +86,23 @@ class RunLock:
             self.fh.close()
             self.fh = None
 
+    @staticmethod
+    def held(directory: str) -> bool:
+        """Whether a live process holds the lock of ``directory`` (read-only: creates nothing)."""
+        import fcntl
+
+        try:
+            fh = open(os.path.join(directory, ".lock"))
+        except OSError:
+            return False
+        with fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(fh, fcntl.LOCK_UN)
+            return False
+
 
 def die_with_parent() -> None:
     """In a worker process (a pool initializer): get SIGTERM when the parent dies, even by ``kill -9``, so

@@ -120,6 +120,120 @@ def run_trial(t: dict, threads: int = 1) -> str:
     return t["run"]
 
 
+def _checkpoint_summary(run: str) -> dict | None:
+    """Step, training time and pretraining time of a run's checkpoint, read memory-mapped (a GENTLE
+    checkpoint is > 1 GB while pretraining), or None without one."""
+    import torch
+
+    from tcmrl.agent import CHECKPOINT
+
+    path = os.path.join(run, CHECKPOINT)
+    if not os.path.exists(path):
+        return None
+    try:
+        st = torch.load(path, weights_only=True, mmap=True, map_location="cpu")
+        return {"step": int(st["step"]), "train_time": float(st.get("train_time", 0.0)),
+                "pretrain_time": float(st.get("pretrain_time", 0.0))}
+    except Exception as e:  # noqa: BLE001  (a damaged checkpoint is a state to show, not a crash of the listing)
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+
+
+def _last_step(path: str) -> int | None:
+    """The last ``step`` of a ``*.jsonl`` log (pretraining has its own step axis)."""
+    return _last_metrics_of(path).get("step")
+
+
+def _seconds_per_step(run: str) -> float | None:
+    """Mean training seconds per step of the finished seeds beside ``run`` (same family/method/variant)."""
+    parent = os.path.dirname(run)
+    rates = []
+    for d in sorted(os.listdir(parent)) if os.path.isdir(parent) else []:
+        try:
+            with open(os.path.join(parent, d, "train_summary.json")) as fh:
+                s = json.load(fh)
+            rates.append(float(s["train_time_s"]) / int(s["step"]))
+        except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+            continue
+    return sum(rates) / len(rates) if rates else None
+
+
+def trial_state(t: dict) -> dict:
+    """Where one trial stands, from its files alone (nothing is written, no lock is taken):
+    ``done`` (evaluated at its steps), ``running`` (another process holds its run lock), ``to evaluate``
+    (trained, not meta-tested), ``pretraining`` / ``partial`` (a checkpoint to resume from), ``failed``
+    (``error.log`` newer than the checkpoint), ``not started``. ``hours_left``: the remaining RL steps at
+    this run's own mean rate (its checkpoint's training time), else at its finished sibling seeds' rate;
+    pretraining time left is not estimated."""
+    from tcmrl.files import RunLock
+    from tcmrl.train import evaluated_at
+
+    run, steps = t["run"], t["steps"] or _default_steps(t)
+    out = {"run": run, "steps": steps, "step": 0, "state": "not started", "hours_left": None, "note": ""}
+    if evaluated_at(run) >= steps:
+        return {**out, "state": "done", "step": steps, "hours_left": 0.0}
+    ck = _checkpoint_summary(run)
+    if ck and "error" in ck:
+        return {**out, "state": "failed", "note": f"checkpoint unreadable: {ck['error']}"}
+    rate = ck["train_time"] / ck["step"] if ck and ck["step"] else _seconds_per_step(run)
+    if ck:
+        out["step"] = ck["step"]
+        if ck["step"] >= steps:
+            out.update(state="to evaluate", hours_left=0.0)
+        elif ck["step"] == 0:
+            done = _last_step(os.path.join(run, "pretrain_metrics.jsonl"))
+            out.update(state="pretraining", note=f"pretraining step {done}, {ck['pretrain_time'] / 3600:.2f} h so far"
+                       if done is not None else "")
+        else:
+            out["state"] = "partial"
+    elif os.path.exists(os.path.join(run, "metrics.jsonl")):
+        out["note"] = f"logged to step {_last_step(os.path.join(run, 'metrics.jsonl'))} before any checkpoint: restarts at 0"
+    err = os.path.join(run, "error.log")
+    if os.path.exists(err) and out["state"] not in ("to evaluate",):
+        ck_time = os.path.getmtime(os.path.join(run, "checkpoint.pt")) if ck else 0.0
+        if os.path.getmtime(err) > ck_time:
+            out.update(state="failed", note=f"see {err}")
+    if RunLock.held(run):
+        logged = _last_step(os.path.join(run, "metrics.jsonl"))
+        out.update(state="running", step=logged or out["step"],
+                   note=f"last checkpoint at step {ck['step']}" if ck else "no checkpoint yet")
+    if out["hours_left"] is None and rate:
+        out["hours_left"] = (steps - out["step"]) * rate / 3600
+    return out
+
+
+def _default_steps(t: dict) -> int:
+    from tcmrl.config import make_train_config
+
+    return make_train_config(t["family"], t["method"], variant=t["variant"], **t["overrides"]).steps
+
+
+def plan(grids: list[dict]) -> list[dict]:
+    """``trial_state`` of every trial of ``grids`` (a trial listed by two grids is shown once)."""
+    seen, rows = set(), []
+    for g in grids:
+        for t in trials(g):
+            if t["run"] not in seen:
+                seen.add(t["run"])
+                rows.append(trial_state(t))
+    return rows
+
+
+def format_plan(rows: list[dict]) -> list[str]:
+    """The plan as plain lines: one per trial, then the totals (what is still to run, in core-hours)."""
+    width = max(len(r["run"]) for r in rows)
+    lines = [f"{'trial':<{width}}  {'state':<12} {'step':>13}  {'left (est.)':>11}  note"]
+    for r in rows:
+        left = "" if r["hours_left"] is None else f"{r['hours_left']:.2f} h"
+        lines.append(f"{r['run']:<{width}}  {r['state']:<12} {r['step']:>6}/{r['steps']:<6}  {left:>11}  {r['note']}")
+    todo = [r for r in rows if r["state"] != "done"]
+    known = sum(r["hours_left"] or 0.0 for r in todo)
+    unknown = sum(r["hours_left"] is None for r in todo)
+    lines.append(f"{len(rows) - len(todo)}/{len(rows)} done; {len(todo)} to run: {known:.1f} core-hours of RL "
+                 f"steps estimated" + (f", {unknown} without an estimate (no finished seed to time)" if unknown else "")
+                 + "; pretraining and meta-testing not included")
+    return lines
+
+
 def _check_saved_config(run: str, cfg, requested: dict) -> None:
     """A trial directory is reused only if its saved config agrees with every field the grid sets."""
     from tcmrl.config import load_config
@@ -165,9 +279,13 @@ class SweepResult(list):
 
 def _last_metrics(run: str) -> dict:
     """The last logged step of a trial and its latest meta-test return (or Q loss), from ``metrics.jsonl``."""
+    return _last_metrics_of(os.path.join(run, "metrics.jsonl"))
+
+
+def _last_metrics_of(path: str) -> dict:
     out: dict = {}
     try:
-        with open(os.path.join(run, "metrics.jsonl"), "rb") as fh:
+        with open(path, "rb") as fh:
             fh.seek(0, os.SEEK_END)
             start = max(0, fh.tell() - 65536)
             fh.seek(start)
