@@ -186,9 +186,10 @@ def trial_state(t: dict) -> dict:
         else:
             out["state"] = "partial"
     elif os.path.exists(os.path.join(run, "metrics.jsonl")):
-        out["note"] = f"logged to step {_last_step(os.path.join(run, 'metrics.jsonl'))} before any checkpoint: restarts at 0"
+        logged = _last_step(os.path.join(run, "metrics.jsonl"))
+        out["note"] = f"logged to step {logged} before any checkpoint: restarts at 0"
     err = os.path.join(run, "error.log")
-    if os.path.exists(err) and out["state"] not in ("to evaluate",):
+    if os.path.exists(err) and out["state"] != "to evaluate":
         ck_time = os.path.getmtime(os.path.join(run, "checkpoint.pt")) if ck else 0.0
         if os.path.getmtime(err) > ck_time:
             out.update(state="failed", note=f"see {err}")
