@@ -114,6 +114,34 @@ def test_resume_gives_identical_results(data_file, tmp_path, precision, brac):
     assert part.step == 27
 
 
+def test_resume_may_change_the_runtime_fields(data_file, tmp_path):
+    """``checkpoint_every`` (like ``steps`` and ``device``) is how a run executes, not what it computes: a run
+    resumed by ``train_and_evaluate`` with a denser cadence checkpoints at it and ends bit-identical to an
+    uninterrupted run; a field that changes the computation is refused on resume."""
+    from tcmrl.agent import read_checkpoint
+    from tcmrl.train import train_and_evaluate
+
+    cfg = lambda steps, every, log=5: _cfg(data_file, steps=steps, checkpoint_every=every, log_every=log,  # noqa: E731
+                                           eval_every=0)
+    full = Trainer(cfg(30, 20), str(tmp_path / "full"))
+    full.fit(progress=False)
+    run = str(tmp_path / "part")
+    Trainer(cfg(30, 20), run).fit(stop_at=20, progress=False)
+    resumed = Trainer(cfg(30, 5), run, resume=True)
+    resumed.fit(stop_at=27, progress=False)
+    assert read_checkpoint(run)["step"] == 27 and resumed.cfg.checkpoint_every == 5
+    train_and_evaluate(cfg(30, 5), run, offline=False)  # resumes from 27, with the requested cadence
+    assert json.load(open(os.path.join(run, "config.json")))["checkpoint_every"] == 5
+    final = Trainer(cfg(30, 5), run, resume=True, read_only=True)
+    assert final.step == 30
+    for (k, v), (_, w) in zip(full.ac.state_dict().items(), final.ac.state_dict().items()):
+        assert torch.equal(v, w), k
+    with pytest.raises(ConfigError, match="must be a multiple of 'log_every' = 5"):  # the run's own log_every
+        train_and_evaluate(cfg(40, 3, log=1), run, offline=False)
+    with pytest.raises(ConfigError, match=r"different config \(fields \['lr'\]\)"):
+        Trainer(_cfg(data_file, steps=30, checkpoint_every=5, log_every=5, eval_every=0, lr=1e-3), run, resume=True)
+
+
 @needs_bf16
 def test_bf16_matmul_precision_is_applied_and_scoped(data_file, tmp_path):
     a, b = torch.randn(512, 256), torch.randn(256, 256)

@@ -126,8 +126,9 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 }
 
 # Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may
-# change them (``steps``: to train on).
-RUNTIME_FIELDS = ("steps", "device", "wandb_project")
+# change them (``steps``: to train on; ``checkpoint_every``: a slow run resumed near a deadline may save
+# more often, since a checkpoint never changes what is computed).
+RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every")
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
 # the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).

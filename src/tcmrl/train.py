@@ -29,7 +29,7 @@ import torch
 
 from tcmrl import evaluation
 from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint, write_run_info
-from tcmrl.config import RUNTIME_FIELDS, TrainConfig, load_config
+from tcmrl.config import RUNTIME_FIELDS, TrainConfig, check_new, load_config
 from tcmrl.context import infer
 from tcmrl.data import TaskData, load
 from tcmrl.device import make_generator, resolve_device
@@ -440,8 +440,10 @@ def train_and_evaluate(cfg: TrainConfig, run_dir: str, offline: bool = True, pro
         with open(os.path.join(run_dir, "eval", "results.json")) as fh:
             return json.load(fh)
     resume = os.path.exists(os.path.join(run_dir, CHECKPOINT))
-    if resume:
-        steps, cfg = cfg.steps, load_config(os.path.join(run_dir, "config.json"))
-        cfg.steps = steps
+    if resume:  # the saved config, with the runtime fields (steps, device, ...) as requested now
+        requested, cfg = cfg, load_config(os.path.join(run_dir, "config.json"))
+        for k in RUNTIME_FIELDS:
+            setattr(cfg, k, getattr(requested, k))
+        check_new(cfg)
     Trainer(cfg, run_dir, resume=resume).fit(progress=progress)
     return evaluation.evaluate_run(run_dir, offline=offline)
