@@ -179,7 +179,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     fam = get_family(cfg.family, **read_split(run_dir, cfg))
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
-    results = {"run": os.path.abspath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
+    results = {"run": os.path.realpath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
                "device": str(agent.device)}
