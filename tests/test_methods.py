@@ -678,6 +678,41 @@ def test_gentle_unit_cases():
     assert m.loss(SimpleNamespace(ctx=zero, c_task=torch.randn(3, m.latent)))[0].item() == 0.0
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_gentle_early_stopping_is_mbpos_rule_per_task(seed):
+    """``track_best`` (all tasks' members at once) against MBPO's loop, one ensemble per task: a member improves
+    below 99% of its best; a task's counter resets when any member improved, else grows; at ``patience`` the
+    task stops and its members' bests never change again."""
+    from tcmrl.methods.gentle import tasks_stopped, track_best
+
+    g = torch.Generator().manual_seed(seed)
+    n, M, patience, epochs = 7, 3, 2, 15
+    E = n * M
+    rate, until = torch.rand(E, generator=g) * 0.3, torch.randint(1, 10, (E,), generator=g)
+    curves = torch.stack([torch.exp(-rate * torch.minimum(torch.tensor(e), until)) *
+                          (1 + 0.03 * torch.rand(E, generator=g)) for e in range(epochs)])
+    best, since = torch.full((E,), float("inf")), torch.zeros(E, dtype=torch.long)
+    ref_best, counter, stopped, stop_epoch = [float("inf")] * E, [0] * n, [False] * n, [None] * n
+    for e in range(epochs):
+        better = track_best(curves[e], best, since, M, patience)
+        expect = [False] * E
+        for k in range(n):
+            if stopped[k]:
+                continue
+            improved = False
+            for j in range(k * M, (k + 1) * M):
+                if curves[e, j].item() < 0.99 * ref_best[j]:
+                    ref_best[j], expect[j], improved = curves[e, j].item(), True, True
+            counter[k] = 0 if improved else counter[k] + 1
+            stopped[k] = counter[k] >= patience
+            stop_epoch[k] = e if stopped[k] else None
+        assert better.tolist() == expect, e
+        assert best.tolist() == pytest.approx(ref_best), e
+        assert tasks_stopped(since, M, patience).tolist() == stopped, e
+    # the case a global rule gets wrong: tasks stop at different epochs
+    assert len({x for x in stop_epoch if x is not None}) > 1, stop_epoch
+
+
 def test_gentle_pretrains_its_ensembles_and_the_faithful_variant_resumes_on_td3bc(data_file, tmp_path):
     cfg = lambda steps: _cfg(data_file, "gentle", variant="faithful", steps=steps, checkpoint_every=10,  # noqa: E731
                              log_every=10)

@@ -4,9 +4,12 @@ learned dynamics, with the current policy's actions and those of other tasks (BA
 
 Pretraining (E4): one ``n_members``-member ensemble per training task, (s, a) -> (r, Δs), s' = s + Δs, Swish,
 ``dyn_layers`` x ``dyn_hidden``, per-layer L2 decay [2.5e-5, 5e-5, 7.5e-5, 7.5e-5]; MSE summed over members,
-bootstrap indices per member, Adam 1e-3, batch 256, a holdout of 20% (at most 1000) per task; training stops
-once every member has had ``dyn_patience`` epochs without a > 1% holdout improvement (or ``dyn_max_epochs``),
-each member keeping its best weights. All tasks' ensembles train as one batched ensemble. (D: always (r, Δs)
+bootstrap indices per member, Adam 1e-3, batch 256, a holdout of 20% (at most 1000) per task; each task's
+ensemble stops on its own (MBPO's rule, ``track_best``) once none of its members has improved its holdout MSE
+by > 1% for ``dyn_patience`` epochs, each member keeping its best weights; pretraining ends when every task has
+stopped (or at ``dyn_max_epochs``). All tasks' ensembles train as one batched ensemble, the stopped ones left out
+of the batch (a member's Adam update depends on its own gradients only, so the others' training is as if each
+task's ran alone). (D: always (r, Δs)
 with 3 hidden layers, since the library's context holds s'; no observation normalisation.)
 
 Relabel pool (E5 ``before_step``), rebuilt every ``refresh_every`` steps: for each training task k, ``pool_per_task``
@@ -113,6 +116,25 @@ class DynamicsEnsemble(nn.Module):
         return y[..., :1], s + y[..., 1:]
 
 
+def tasks_stopped(since: torch.Tensor, n_members: int, patience: int) -> torch.Tensor:
+    """(n_tasks,) bool: a task's ensemble has stopped when none of its members improved for ``patience`` epochs
+    (its epochs without an improving member = the least of its members' counters)."""
+    return (since.view(-1, n_members) >= patience).all(1)
+
+
+def track_best(hold_mse: torch.Tensor, best: torch.Tensor, since: torch.Tensor, n_members: int,
+               patience: int) -> torch.Tensor:
+    """One epoch of the per-task early stopping, in place on ``best`` / ``since`` (E = n_tasks x n_members):
+    a member of a task still training improves when its holdout MSE is below 99% of its best so far; its
+    counter of epochs since then resets or grows. A stopped task is frozen: its members' bests never change
+    again. Returns ``better`` (E,): the members whose best weights are to be taken from this epoch."""
+    frozen = tasks_stopped(since, n_members, patience).repeat_interleave(n_members)
+    better = (hold_mse < best * 0.99) & ~frozen
+    best.copy_(torch.where(better, hold_mse, best))
+    since.copy_(torch.where(better, torch.zeros_like(since), since + 1))
+    return better
+
+
 def other_tasks(n: int, n_aug: int, rng: np.random.Generator) -> np.ndarray:
     """(n, n_aug): for each task, ``n_aug`` distinct other tasks (offsets 1..n-1 from it: never itself)."""
     return (np.arange(n)[:, None] + 1 + np.argsort(rng.random((n, n - 1)), 1)[:, :n_aug]) % n
@@ -196,9 +218,12 @@ class GENTLE(ContextMethod):
                 e = int(self.dyn_epoch)
                 order = np.argsort(np.random.default_rng([self.train_cfg.seed, 6, e]).random(boot.shape), 2)
                 shuffled = np.take_along_axis(boot, order, 2)
+                live = np.flatnonzero(~tasks_stopped(self.dyn_since, M, m.dyn_patience).cpu().numpy())
+                rows = None if len(live) == n else torch.as_tensor(
+                    (live[:, None] * M + np.arange(M)).reshape(-1), device=hx.device)
                 for b in range(0, boot.shape[2], m.dyn_batch):  # one epoch over the largest bootstrap set
-                    x, y = self._xy(data, shuffled[:, :, b:b + m.dyn_batch].reshape(n * M, -1))
-                    pred = dyn(x)
+                    x, y = self._xy(data, shuffled[live, :, b:b + m.dyn_batch].reshape(len(live) * M, -1))
+                    pred = dyn(x, rows)  # the stopped tasks' members are left out (their bests are final)
                     loss = ((pred - y) ** 2).mean((1, 2)).sum() + dyn.decay()
                     self._dyn_opt.zero_grad(set_to_none=True)
                     loss.backward()
@@ -208,16 +233,18 @@ class GENTLE(ContextMethod):
                     err = ((pred - hy.repeat_interleave(M, 0)) ** 2).mean(-1)
                     w = hmask.repeat_interleave(M, 0)
                     hold_mse = (err * w).sum(1) / w.sum(1)
-                    better = hold_mse < self.dyn_best * 0.99
-                    self.dyn_best.copy_(torch.where(better, hold_mse, self.dyn_best))
-                    self.dyn_since.copy_(torch.where(better, torch.zeros_like(self.dyn_since), self.dyn_since + 1))
+                    better = track_best(hold_mse, self.dyn_best, self.dyn_since, M, m.dyn_patience)
                     for p, best in zip(dyn.parameters(), self._best_weights):
                         best.copy_(torch.where(better.view(-1, 1, 1), p, best))
                 self.dyn_epoch += 1
                 bar.update(1)
-                view.log(int(self.dyn_epoch), {"pretrain/dynamics_holdout_mse": float(hold_mse.mean()),
-                                               "pretrain/dynamics_fit_loss": float(loss.detach()) / (n * M)})
-                if bool((self.dyn_since >= m.dyn_patience).all()) or int(self.dyn_epoch) >= m.dyn_max_epochs:
+                stopped = tasks_stopped(self.dyn_since, M, m.dyn_patience)
+                live_rows = rows if rows is not None else slice(None)
+                view.log(int(self.dyn_epoch), {"pretrain/dynamics_holdout_mse": float(hold_mse[live_rows].mean()),
+                                               "pretrain/dynamics_best_holdout_mse": float(self.dyn_best.mean()),
+                                               "pretrain/dynamics_fit_loss": float(loss.detach()) / (len(live) * M),
+                                               "pretrain/dynamics_tasks_training": len(live)})
+                if bool(stopped.all()) or int(self.dyn_epoch) >= m.dyn_max_epochs:
                     with torch.no_grad():  # every member keeps its best weights
                         for p, best in zip(dyn.parameters(), self._best_weights):
                             p.copy_(best)
