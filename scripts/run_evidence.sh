@@ -11,6 +11,10 @@
 # Lanes T, U (session 7): lane R split over two cores -- T = CSRO seed 2, UNICORN seeds 1-2; U = ER-TRL seeds 1-2;
 # V = ER-TRL seed 2 first, then UNICORN seeds 1-2 (ER-TRL runs 0.8-1.2 steps/s here: a 10k run is 2.3-3.3 h, so
 # both ER-TRL seeds are started in one session and finished in the next).
+# Lanes W-Z (issue 10's runs, written in session 7; each makes its missing datasets first, then its grids):
+# W = Walker data, Hopper and Walker TCMRL/FOCAL 20k; X = Ant and Humanoid likewise; Y = Half-Cheetah-Vel TCMRL and
+# FOCAL seed 0 to 40k, then seeds 1-2 at 10k; Z = one TCMRL run on each sparse reward, Point-Robot seeds 1-2.
+# `tcmrl sweep --plan grids/*.json` lists what every lane has left, with its estimated core-hours.
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
 # editing the checkout while it runs cannot change the code under it (a lane that imports a module lazily
@@ -41,7 +45,11 @@ case "$lane" in
   T) grids="point-robot-csro-s2 point-robot-unicorn-s1 point-robot-unicorn-s2" ;;
   U) grids="point-robot-ertrl-s1 point-robot-ertrl-s2" ;;
   V) grids="point-robot-ertrl-s2 point-robot-unicorn-s1 point-robot-unicorn-s2" ;;
-  *) echo "lane must be one of A-K, Q-V" >&2; exit 2 ;;
+  W) data="walker-rand-params"; grids="hopper-v2 walker-v2" ;;
+  X) data="ant-goal humanoid-dir"; grids="ant-v2 humanoid-v2" ;;
+  Y) grids="cheetah-vel-v2-tcmrl cheetah-vel-v2-focal cheetah-vel-v2-s12" ;;
+  Z) grids="sparse-v2 point-robot-v2-s1 point-robot-v2-s2" ;;
+  *) echo "lane must be one of A-K, Q-Z" >&2; exit 2 ;;
 esac
 if [ "${SNAPSHOT:-0}" = 1 ]; then
   root=$PWD
@@ -50,6 +58,10 @@ if [ "${SNAPSHOT:-0}" = 1 ]; then
   for p in datasets runs logs .venv; do ln -sfn "$root/$p" "$snap/$p"; done
   cd "$snap"
   export PYTHONPATH="$snap/src"
+fi
+if [ -n "${data:-}" ]; then
+  echo "== $(date -u +%FT%TZ) datasets $data" >> "logs/evidence-$lane.log"
+  FAMILIES="$data" bash scripts/make_datasets.sh >> "logs/evidence-$lane.log" 2>&1
 fi
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"

@@ -199,6 +199,8 @@ def trial_state(t: dict) -> dict:
                    note=f"last checkpoint at step {ck['step']}" if ck else "no checkpoint yet")
     if out["hours_left"] is None and rate:
         out["hours_left"] = (steps - out["step"]) * rate / 3600
+    if out["state"] == "not started" and t["data"] and not os.path.exists(t["data"]):
+        out["note"] = f"dataset {t['data']} not made yet"
     return out
 
 
