@@ -273,7 +273,7 @@ def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path,
     text = capsys.readouterr().out
     assert "0/5 done; 5 to run" in text and f"{seed[1]}  partial" in text
     assert {p: os.path.getmtime(p) for p in map(str, root.rglob("*"))} == before
-    missing = dict(grid, data={"point-robot": str(tmp_path / "nowhere.h5")}, seeds=[4])
+    missing = dict(grid, data={"point-robot": str(tmp_path / "nowhere.h5")}, seeds=[4], variants=["full"])
     assert plan([missing])[0]["note"] == f"dataset {tmp_path / 'nowhere.h5'} not made yet"
     # the evaluated runs of the tiny sweep show as done; several grids may be listed together
     tiny = json.loads((out / "grid.json").read_text())
