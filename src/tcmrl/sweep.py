@@ -144,7 +144,8 @@ def _last_step(path: str) -> int | None:
 
 
 def _seconds_per_step(run: str) -> float | None:
-    """Mean training seconds per step of the finished seeds beside ``run`` (same family/method/variant)."""
+    """Mean training seconds per step of the seeds beside ``run`` (same family/method/variant) that wrote a
+    ``train_summary.json`` (at the end of any ``fit``)."""
     parent = os.path.dirname(run)
     rates = []
     for d in sorted(os.listdir(parent)) if os.path.isdir(parent) else []:
