@@ -14,6 +14,9 @@
 # Lanes W-Z (issue 10's runs, written in session 7; each makes its missing datasets first, then its grids):
 # W = Walker data, Hopper and Walker TCMRL/FOCAL 20k; X = Ant and Humanoid likewise; Y = Half-Cheetah-Vel TCMRL and
 # FOCAL seed 0 to 40k, then seeds 1-2 at 10k; Z = one TCMRL run on each sparse reward, Point-Robot seeds 1-2.
+# Session 8: a machine restart had removed runs/ and datasets/ (git-ignored), so issue 11's runs start again:
+# lane 8a = ER-TRL seed 1, then CSRO seed 0; lane 8b = UNICORN seeds 1-2, then CSRO seed 1. Every lane now
+# copies its evaluated runs into evidence/ (scripts/archive_runs.sh) after each grid: commit evidence/.
 # `tcmrl sweep --plan grids/*.json` lists what every lane has left, with its estimated core-hours.
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
@@ -49,10 +52,12 @@ case "$lane" in
   X) data="ant-goal humanoid-dir"; grids="ant-v2 humanoid-v2" ;;
   Y) grids="cheetah-vel-v2-tcmrl cheetah-vel-v2-focal cheetah-vel-v2-s12" ;;
   Z) grids="sparse-v2 point-robot-v2-s1 point-robot-v2-s2" ;;
-  *) echo "lane must be one of A-K, Q-Z" >&2; exit 2 ;;
+  8a) grids="point-robot-ertrl-s1 point-robot-csro-s0" ;;
+  8b) grids="point-robot-unicorn-s1 point-robot-unicorn-s2 point-robot-csro-s1" ;;
+  *) echo "lane must be one of A-K, Q-Z, 8a, 8b" >&2; exit 2 ;;
 esac
+root=$PWD
 if [ "${SNAPSHOT:-0}" = 1 ]; then
-  root=$PWD
   snap="$(mktemp -d)/tcmrl-lane-$lane"
   git worktree add -f --detach "$snap" HEAD -q
   for p in datasets runs logs .venv; do ln -sfn "$root/$p" "$snap/$p"; done
@@ -66,4 +71,6 @@ fi
 for g in $grids; do
   echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"
   .venv/bin/tcmrl sweep "grids/$g.json" --workers 1 >> "logs/evidence-$lane.log" 2>&1
+  out=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['out'])" "grids/$g.json")
+  bash "$root/scripts/archive_runs.sh" "$out" "$root/evidence" >> "logs/evidence-$lane.log" 2>&1
 done
