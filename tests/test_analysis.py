@@ -414,3 +414,29 @@ def test_report_adds_the_best_of_corros_negative_generators(tmp_path):
     md = "\n".join(_method_tables(runs, str(tmp_path)))
     assert "## Ablations of CORRO" in md and "| point-robot | rr | 2 |" in md
     assert "| point-robot | best of full, rr: rr | 2 | -5.25" in md
+
+
+def test_archived_runs_report_without_checkpoints_or_dataset(tiny_sweep, tmp_path):
+    """scripts/archive_runs.sh keeps what the report reads (no checkpoint, no TensorBoard files): a report
+    of the archived copies, on a machine without the dataset, has the same returns and Table 9 from run.json."""
+    import subprocess
+
+    from tcmrl.analysis.report import report
+
+    out, runs = tiny_sweep
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    subprocess.run(["bash", os.path.join(root, "scripts", "archive_runs.sh"), str(out / "runs"), str(tmp_path)],
+                   check=True, capture_output=True)
+    archived = [str(tmp_path / "runs" / os.path.relpath(r, out / "runs")) for r in runs]
+    for a in archived:
+        assert os.path.exists(os.path.join(a, "eval", "results.json"))
+        assert not os.path.exists(os.path.join(a, "checkpoint.pt")) and not os.path.exists(os.path.join(a, "tb"))
+        cfg = json.load(open(os.path.join(a, "config.json")))
+        json.dump(dict(cfg, data=str(tmp_path / "elsewhere" / os.path.basename(cfg["data"]))),
+                  open(os.path.join(a, "config.json"), "w"))
+    text = open(report(archived, str(tmp_path / "rep"), tsne=False)).read()
+    original = open(out / "runs" / "report" / "report.md").read()
+    table2 = [ln for ln in original.splitlines() if ln.startswith("| point-robot | tcmrl | 2 |")]
+    assert table2 and table2[0] in text
+    t9 = [ln for ln in original.splitlines() if ln.startswith("| point-robot | ") and "(quick)" in ln]
+    assert t9 and t9[0] in text

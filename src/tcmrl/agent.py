@@ -104,10 +104,11 @@ def read_checkpoint(run_dir: str, device=None) -> dict:
     return load_weights(path, map_location=device)
 
 
-def write_run_info(run_dir: str, data_path: str, resumed: bool) -> None:
+def write_run_info(run_dir: str, data_path: str, resumed: bool, summary: dict | None = None) -> None:
     """``run.json``: the dataset as an absolute path, a path relative to the run and a content fingerprint
-    (so a moved run still finds its data, and a different file is refused), and the provenance of every
-    start of the run (versions, git commit, command line)."""
+    (so a moved run still finds its data, and a different file is refused), the dataset's ``summary``
+    (family, profile, average return: the report's Table 9 for a run whose dataset is not on this machine),
+    and the provenance of every start of the run (versions, git commit, command line)."""
     from tcmrl.data.storage import fingerprint
     from tcmrl.files import write_json
     from tcmrl.provenance import provenance
@@ -122,7 +123,7 @@ def write_run_info(run_dir: str, data_path: str, resumed: bool) -> None:
             info = {}
     absolute = os.path.abspath(data_path)
     info["data"] = {"path": data_path, "absolute": absolute, "relative_to_run": os.path.relpath(absolute, run_dir),
-                    "fingerprint": fingerprint(absolute)}
+                    "fingerprint": fingerprint(absolute), **({"summary": summary} if summary else {})}
     info.setdefault("starts", []).append(provenance())
     write_json(path, info)
 

@@ -218,7 +218,8 @@ class Trainer:
             split = {k: ds.split[k] for k in ("seed", "split", "test_tasks") if k in ds.split}
             write_json(os.path.join(run_dir, SPLIT), split)
             if ds.path:
-                write_run_info(run_dir, ds.path, resumed=resume)
+                write_run_info(run_dir, ds.path, resumed=resume, summary={
+                    "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean())})
         except BaseException:
             self.release()
             raise

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tcmrl.agent import RUN_INFO
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.config import config_from_dict, make_train_config, read_json_object
 from tcmrl.envs import FAMILIES, paper_family
@@ -507,12 +508,20 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
     t9 = table9_dataset_returns()
     for r in runs:
         d = r["cfg"]["data"]
-        if d in seen or not os.path.exists(d):
+        if d in seen:
             continue
+        if os.path.exists(d):
+            ds = load(d, verify=False)
+            family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
+        else:  # an archived run (evidence/): the summary its training recorded in run.json, if any
+            info = os.path.join(r["path"], RUN_INFO)
+            summ = read_json_object(info, "run info").get("data", {}).get("summary") if os.path.exists(info) else None
+            if not summ:
+                continue
+            family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
         seen.add(d)
-        ds = load(d, verify=False)
-        md.append(f"| {ds.family} | {os.path.basename(d)} ({ds.profile}) | {ds.returns().mean():.2f} | "
-                  f"{t9.get(paper_family(ds.family), 'n/a')} |")
+        md.append(f"| {family} | {os.path.basename(d)} ({profile}) | {avg:.2f} | "
+                  f"{t9.get(paper_family(family), 'n/a')} |")
     return md
 
 
