@@ -60,6 +60,7 @@ root=$PWD
 if [ "${SNAPSHOT:-0}" = 1 ]; then
   snap="$(mktemp -d)/tcmrl-lane-$lane"
   git worktree add -f --detach "$snap" HEAD -q
+  mkdir -p datasets runs logs  # a link to a missing folder would refuse every write through it
   for p in datasets runs logs .venv; do ln -sfn "$root/$p" "$snap/$p"; done
   cd "$snap"
   export PYTHONPATH="$snap/src"
