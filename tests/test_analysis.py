@@ -265,6 +265,9 @@ def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path,
     assert [rows[seed[k]]["state"] for k in range(5)] == ["to evaluate", "partial", "running", "failed",
                                                           "not started"]
     assert rows[seed[1]]["step"] == 4 and rows[seed[2]]["note"] == "last checkpoint at step 2"
+    with RunLock(seed[0]):  # trained to its steps, its lock held: the sweep's final meta-test is running
+        row = plan([load_grid(str(tmp_path / "g.json"))])[0]
+    assert (row["state"], row["note"]) == ("running", "meta-testing (trained to step 8)")
     ck = torch.load(os.path.join(seed[1], "checkpoint.pt"), weights_only=True)
     assert rows[seed[1]]["hours_left"] == pytest.approx(4 * ck["train_time"] / 4 / 3600)
     sums = [json.load(open(p)) for p in sorted(root.rglob("train_summary.json"))]

@@ -142,6 +142,28 @@ def test_resume_may_change_the_runtime_fields(data_file, tmp_path):
         Trainer(_cfg(data_file, steps=30, checkpoint_every=5, log_every=5, eval_every=0, lr=1e-3), run, resume=True)
 
 
+def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tmp_path, monkeypatch):
+    """The final meta-test of a sweep trial is still the run's one writer: another process is refused and
+    ``sweep --plan`` shows it running, not "to evaluate"."""
+    from tcmrl import evaluation
+    from tcmrl.files import RunLock
+    from tcmrl.train import train_and_evaluate
+
+    run, seen = str(tmp_path / "run"), []
+    real = evaluation.evaluate_run
+
+    def watched(run_dir, **kw):
+        seen.append(RunLock.held(run_dir))
+        with pytest.raises(ConfigError, match="another process is writing"):
+            RunLock(run_dir).__enter__()
+        return real(run_dir, **kw)
+
+    monkeypatch.setattr(evaluation, "evaluate_run", watched)
+    res = train_and_evaluate(_cfg(data_file, steps=4, checkpoint_every=2, log_every=2, eval_every=0), run,
+                             offline=False)
+    assert seen == [True] and res["step"] == 4 and not RunLock.held(run)
+
+
 @needs_bf16
 def test_bf16_matmul_precision_is_applied_and_scoped(data_file, tmp_path):
     a, b = torch.randn(512, 256), torch.randn(256, 256)

@@ -196,8 +196,10 @@ def trial_state(t: dict) -> dict:
             out.update(state="failed", note=f"see {err}")
     if RunLock.held(run):
         logged = _last_step(os.path.join(run, "metrics.jsonl"))
-        out.update(state="running", step=logged or out["step"],
-                   note=f"last checkpoint at step {ck['step']}" if ck else "no checkpoint yet")
+        note = f"last checkpoint at step {ck['step']}" if ck else "no checkpoint yet"
+        if ck and ck["step"] >= steps:
+            note = f"meta-testing (trained to step {ck['step']})"
+        out.update(state="running", step=logged or out["step"], note=note)
     if out["hours_left"] is None and rate:
         out["hours_left"] = (steps - out["step"]) * rate / 3600
     if out["state"] == "not started" and t["data"] and not os.path.exists(t["data"]):

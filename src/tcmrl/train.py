@@ -447,4 +447,5 @@ def train_and_evaluate(cfg: TrainConfig, run_dir: str, offline: bool = True, pro
             setattr(cfg, k, getattr(requested, k))
         check_new(cfg)
     Trainer(cfg, run_dir, resume=resume).fit(progress=progress)
-    return evaluation.evaluate_run(run_dir, offline=offline)
+    with RunLock(run_dir):  # still this run's one writer while it meta-tests (``sweep --plan``: running)
+        return evaluation.evaluate_run(run_dir, offline=offline)
