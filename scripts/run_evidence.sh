@@ -17,6 +17,8 @@
 # Session 8: a machine restart had removed runs/ and datasets/ (git-ignored), so issue 11's runs start again:
 # lane 8a = ER-TRL seed 1, then CSRO seed 0; lane 8b = UNICORN seeds 1-2, then CSRO seed 1. Every lane now
 # copies its evaluated runs into evidence/ (scripts/archive_runs.sh) after each grid: commit evidence/.
+# Lane "queue FILE": grid names (or data:FAMILY), one per line, taken first-come by every lane started on the
+# same FILE (one per core) until it is empty; edit FILE to reorder or add work while they run.
 # `tcmrl sweep --plan grids/*.json` lists what every lane has left, with its estimated core-hours.
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
@@ -54,7 +56,8 @@ case "$lane" in
   Z) grids="sparse-v2 point-robot-v2-s1 point-robot-v2-s2" ;;
   8a) grids="point-robot-ertrl-s1 point-robot-csro-s0" ;;
   8b) grids="point-robot-unicorn-s1 point-robot-unicorn-s2 point-robot-csro-s1" ;;
-  *) echo "lane must be one of A-K, Q-Z, 8a, 8b" >&2; exit 2 ;;
+  queue) queue=$(realpath "${2:?usage: run_evidence.sh queue FILE}"); grids="" ;;
+  *) echo "lane must be one of A-K, Q-Z, 8a, 8b, queue FILE" >&2; exit 2 ;;
 esac
 root=$PWD
 if [ "${SNAPSHOT:-0}" = 1 ]; then
@@ -65,13 +68,33 @@ if [ "${SNAPSHOT:-0}" = 1 ]; then
   cd "$snap"
   export PYTHONPATH="$snap/src"
 fi
+log="logs/evidence-$lane${queue:+-$$}.log"
 if [ -n "${data:-}" ]; then
-  echo "== $(date -u +%FT%TZ) datasets $data" >> "logs/evidence-$lane.log"
-  FAMILIES="$data" bash scripts/make_datasets.sh >> "logs/evidence-$lane.log" 2>&1
+  echo "== $(date -u +%FT%TZ) datasets $data" >> "$log"
+  FAMILIES="$data" bash scripts/make_datasets.sh >> "$log" 2>&1
 fi
-for g in $grids; do
-  echo "== $(date -u +%FT%TZ) sweep $g" >> "logs/evidence-$lane.log"
-  .venv/bin/tcmrl sweep "grids/$g.json" --workers 1 >> "logs/evidence-$lane.log" 2>&1
-  out=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['out'])" "grids/$g.json")
-  bash "$root/scripts/archive_runs.sh" "$out" "$root/evidence" >> "logs/evidence-$lane.log" 2>&1
-done
+run_grid() {  # one grid (or "data:FAMILY": make that dataset), then archive the grid's evaluated runs
+  echo "== $(date -u +%FT%TZ) ${1/#data:/datasets } " >> "$log"
+  case $1 in
+    data:*) FAMILIES="${1#data:}" bash scripts/make_datasets.sh >> "$log" 2>&1; return ;;
+  esac
+  .venv/bin/tcmrl sweep "grids/$1.json" --workers 1 >> "$log" 2>&1 || echo "== sweep $1 failed" >> "$log"
+  out=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['out'])" "grids/$1.json" 2>/dev/null) || return 0
+  bash "$root/scripts/archive_runs.sh" "$out" "$root/evidence" >> "$log" 2>&1
+}
+pop() {  # the queue's first entry, removed from it under a lock (so lanes sharing a queue never take the same)
+  exec 9>>"$queue.lock"
+  flock 9
+  local first
+  first=$(grep -m1 -v -e '^[[:space:]]*#' -e '^[[:space:]]*$' "$queue" || true)
+  if [ -n "$first" ]; then
+    grep -v -x -F -e "$first" "$queue" > "$queue.tmp" || true
+    mv "$queue.tmp" "$queue"
+  fi
+  flock -u 9
+  echo "$first"
+}
+for g in $grids; do run_grid "$g"; done
+if [ -n "${queue:-}" ]; then  # edit the queue file at any time to reorder what the lanes take next
+  while g=$(pop) && [ -n "$g" ]; do run_grid "$g"; done
+fi
