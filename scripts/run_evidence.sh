@@ -17,8 +17,11 @@
 # Session 8: a machine restart had removed runs/ and datasets/ (git-ignored), so issue 11's runs start again:
 # lane 8a = ER-TRL seed 1, then CSRO seed 0; lane 8b = UNICORN seeds 1-2, then CSRO seed 1. Every lane now
 # copies its evaluated runs into evidence/ (scripts/archive_runs.sh) after each grid: commit evidence/.
-# Lane "queue FILE": grid names (or data:FAMILY), one per line, taken first-come by every lane started on the
-# same FILE (one per core) until it is empty; edit FILE to reorder or add work while they run.
+# Lane "queue FILE": grid names (or data:FAMILY), one job per line, taken first-come by every lane started on
+# the same FILE (one per core) until it is empty; edit FILE to reorder or add work while they run. A line of
+# several names is run in order by the lane that takes it (a dataset, then the grids that need it).
+# grids/queue-next.txt is the plan of what is left: cp grids/queue-next.txt logs/queue.txt, then start
+# SNAPSHOT=1 nohup bash scripts/run_evidence.sh queue logs/queue.txt & once per core.
 # `tcmrl sweep --plan grids/*.json` lists what every lane has left, with its estimated core-hours.
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
@@ -96,5 +99,7 @@ pop() {  # the queue's first entry, removed from it under a lock (so lanes shari
 }
 for g in $grids; do run_grid "$g"; done
 if [ -n "${queue:-}" ]; then  # edit the queue file at any time to reorder what the lanes take next
-  while g=$(pop) && [ -n "$g" ]; do run_grid "$g"; done
+  while line=$(pop) && [ -n "$line" ]; do
+    for g in $line; do run_grid "$g"; done  # one line, one lane: "data:F grid-on-F" keeps the order
+  done
 fi
