@@ -510,15 +510,15 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
         d = r["cfg"]["data"]
         if d in seen:
             continue
-        if os.path.exists(d):
+        info = os.path.join(r["path"], RUN_INFO)  # the summary training recorded: no dataset to read
+        summ = read_json_object(info, "run info").get("data", {}).get("summary") if os.path.exists(info) else None
+        if summ:
+            family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
+        elif os.path.exists(d):  # a run older than the summary
             ds = load(d, verify=False)
             family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
-        else:  # an archived run (evidence/): the summary its training recorded in run.json, if any
-            info = os.path.join(r["path"], RUN_INFO)
-            summ = read_json_object(info, "run info").get("data", {}).get("summary") if os.path.exists(info) else None
-            if not summ:
-                continue
-            family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
+        else:
+            continue
         seen.add(d)
         md.append(f"| {family} | {os.path.basename(d)} ({profile}) | {avg:.2f} | "
                   f"{t9.get(paper_family(family), 'n/a')} |")
