@@ -141,6 +141,7 @@ CASES = [  # (argv, a piece of the one-line message)
     (TRAIN + ["--device", "gpu"], "--device: must be auto, cpu, cuda or cuda:N"),
     (TRAIN + ["--set", "device=tpu"], "field 'device' must be auto, cpu, cuda or cuda:N"),
     (["evaluate", "{run}", "--device", "cuda:x"], "--device: must be auto, cpu, cuda or cuda:N"),
+    (["evaluate", "{run}", "--eval-seeds", "0"], "--eval-seeds: must be in [1, 1000), got 0"),
     (["bench", "train", "--device", "mps"], "--device: must be auto, cpu, cuda or cuda:N"),
     (["bench", "overhead", "--rounds", "0"], "--rounds: must be in [1"),
     (["quickstart", "--out", "{d}/afile"], "afile"),

@@ -306,6 +306,27 @@ def test_ertrl_makes_five_gan_steps_and_the_entropy_leaves_g_alone(data_file, tm
 # -- a trained policy to act with (issue 13, 1) ----------------------------------------------------------
 
 
+def test_evaluate_with_several_eval_seeds_is_the_mean_of_one_seed_runs(data_file, tmp_path, capsys):
+    """``eval_seeds`` k: the returns of the seeds 3..3+k-1, each as a one-seed evaluate gives it, averaged."""
+    from tcmrl.cli import main
+    from tcmrl.evaluation import evaluate_run
+
+    run = str(tmp_path / "r")
+    Trainer(_cfg(data_file, "tcmrl", steps=5), run).fit(progress=False)
+    one = [evaluate_run(run, seed=s, splits=("test",), offline=True)["ood"] for s in (3, 4, 5)]
+    res = evaluate_run(run, seed=3, splits=("test",), offline=True, eval_seeds=3)
+    got = res["ood"]
+    assert res["eval_seeds"] == [3, 4, 5]
+    assert got["return_per_eval_seed"] == pytest.approx([r["return"] for r in one])
+    assert got["return"] == pytest.approx(np.mean([r["return"] for r in one]))
+    assert got["per_task_return"] == pytest.approx(np.mean([r["per_task_return"] for r in one], 0))
+    assert got["adaptation_curve"] == pytest.approx(np.mean([r["adaptation_curve"] for r in one], 0))
+    assert got["offline_context_return"] == pytest.approx(np.mean([r["offline_context_return"] for r in one]))
+    assert len(set(got["return_per_eval_seed"])) > 1  # the seeds do differ: the mean is not one seed's
+    assert main(["evaluate", run, "--eval-seeds", "2"]) == 0
+    assert "over eval seeds" in capsys.readouterr().out
+
+
 def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
     """``tcmrl.load_run`` acting in Algorithm 2's loop by hand gives ``tcmrl evaluate``'s returns."""
     import tcmrl

@@ -195,12 +195,16 @@ def _default_method() -> str:
 def cmd_evaluate(args) -> int:
     from tcmrl.evaluation import evaluate_run
 
-    res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data, device=args.device)
+    res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data, device=args.device,
+                       eval_seeds=args.eval_seeds)
     for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
         r = res[tag]
         curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
         extra = f"; offline-context protocol {r['offline_context_return']:.2f}" if "offline_context_return" in r else ""
-        print(f"{name}: return {r['return']:.2f} (random policy {r['random_policy_return']:.2f}); "
+        spread = ""
+        if "return_per_eval_seed" in r:
+            spread = " over eval seeds " + ", ".join(f"{x:.2f}" for x in r["return_per_eval_seed"])
+        print(f"{name}: return {r['return']:.2f}{spread} (random policy {r['random_policy_return']:.2f}); "
               f"per-episode [{curve}]{extra}")
     print(f"wrote {args.run}/eval/results.json and contexts.npz")
     return 0
@@ -444,6 +448,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="meta-test a run (Algorithm 2) on test and training tasks")
     ev.add_argument("run", help="run directory")
     ev.add_argument("--seed", type=SEED, default=0)
+    ev.add_argument("--eval-seeds", type=_int_in(1, 1000), metavar="K",
+                    help="repeat every protocol with the seeds SEED..SEED+K-1 and report their mean "
+                         "(default: the config's eval_seeds, 1)")
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")

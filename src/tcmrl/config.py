@@ -87,6 +87,9 @@ class TrainConfig:
     eval_every: int = 5_000  # gradient steps between evaluations during training (0 = never)
     adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
     explore_steps: int = -1  # t_r random-action steps at the start of each task; -1 = one horizon
+    # the final meta-test repeats with this many evaluation seeds (seed, seed+1, ...) and reports their mean:
+    # with 20 test tasks one seed's exploration episode can move a return by ~5 (docs/results.md, session 9)
+    eval_seeds: int = 1
     # -- bookkeeping -------------------------------------------------------------------------
     log_every: int = 100
     checkpoint_every: int = 2_000
@@ -128,7 +131,7 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 # Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may
 # change them (``steps``: to train on; ``checkpoint_every``: a slow run resumed near a deadline may save
 # more often, since a checkpoint never changes what is computed).
-RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every")
+RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every", "eval_seeds")
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
 # the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).
@@ -315,7 +318,7 @@ def check(cfg: TrainConfig) -> None:
             raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")
     if cfg.malloc_mmap_threshold_mib < 0:
         raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
-    for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay"):
+    for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay", "eval_seeds"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
     for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",

@@ -159,11 +159,15 @@ def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> tor
 
 
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
-                 n_offline_contexts: int = 10, data: str | None = None, device=None) -> dict:
+                 n_offline_contexts: int = 10, data: str | None = None, device=None,
+                 eval_seeds: int | None = None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
 
-    Writes ``eval/results.json`` (returns, adaptation curves, random-policy floor, timings) and
-    ``eval/contexts.npz`` (contexts of every rollout episode and of offline trajectories).
+    With ``eval_seeds`` k (default: the config's) every protocol runs with the seeds seed, ..., seed+k-1 and
+    the returns, per-task returns and adaptation curves are their means (``return_per_eval_seed`` lists each
+    seed's); the rollout contexts in ``contexts.npz`` are the first seed's. Writes ``eval/results.json``
+    (returns, adaptation curves, random-policy floor, timings per seed) and ``eval/contexts.npz`` (contexts
+    of every rollout episode and of offline trajectories).
     """
     import os
     import time
@@ -171,18 +175,23 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     from tcmrl.agent import Agent, read_split, resolve_data
     from tcmrl.data import TaskData, load
     from tcmrl.envs import get_family
+    from tcmrl.errors import ConfigError
     from tcmrl.files import atomic_path, write_json
     from tcmrl.nets import matmul_precision
 
     agent = Agent.load(run_dir, device)
     cfg = agent.cfg
+    n_seeds = cfg.eval_seeds if eval_seeds is None else eval_seeds
+    if n_seeds < 1:
+        raise ConfigError(f"eval_seeds must be >= 1, got {n_seeds}")
+    seeds = [seed + k for k in range(n_seeds)]
     fam = get_family(cfg.family, **read_split(run_dir, cfg))
     out_dir = os.path.join(run_dir, "eval")
     os.makedirs(out_dir, exist_ok=True)
     results = {"run": os.path.realpath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
-               "device": str(agent.device)}
+               "eval_seeds": seeds, "device": str(agent.device)}
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")
@@ -195,20 +204,26 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
             ids = fam.test_tasks if split == "test" else fam.train_tasks
             tag = "ood" if split == "test" else "id"
             t0 = time.perf_counter()
-            res = meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=seed,
-                            train_contexts=train_ctx)
-            dt = time.perf_counter() - t0
+            runs = [meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=s,
+                              train_contexts=train_ctx) for s in seeds]
+            dt = (time.perf_counter() - t0) / len(seeds)
+            final = np.stack([r["final_return"] for r in runs])  # (eval seeds, tasks)
             rnd = random_policy_return(fam, ids, seed=seed)
-            results[tag] = {"return": float(res["final_return"].mean()),
-                            "per_task_return": res["final_return"].tolist(), "task_ids": [int(i) for i in ids],
-                            "adaptation_curve": res["episode_returns"].mean(0).tolist(),
+            results[tag] = {"return": float(final.mean()),
+                            "per_task_return": final.mean(0).tolist(), "task_ids": [int(i) for i in ids],
+                            "adaptation_curve": np.mean([r["episode_returns"].mean(0) for r in runs], 0).tolist(),
                             "random_policy_return": float(rnd.mean()), "test_time_s": dt}
-            arrays[f"{tag}_task_ids"] = res["task_ids"]
-            arrays[f"{tag}_episode_contexts"] = res["episode_contexts"]
-            arrays[f"{tag}_episode_returns"] = res["episode_returns"]
+            if len(seeds) > 1:
+                results[tag]["return_per_eval_seed"] = final.mean(1).tolist()
+            arrays[f"{tag}_task_ids"] = runs[0]["task_ids"]
+            arrays[f"{tag}_episode_contexts"] = runs[0]["episode_contexts"]
+            arrays[f"{tag}_episode_returns"] = runs[0]["episode_returns"]
             if offline:
-                off = offline_context_test(agent, fam, np.asarray(ids), all_data, seed=seed)
-                results[tag]["offline_context_return"] = float(off["final_return"].mean())
+                off = [offline_context_test(agent, fam, np.asarray(ids), all_data, seed=s)["final_return"].mean()
+                       for s in seeds]
+                results[tag]["offline_context_return"] = float(np.mean(off))
+                if len(seeds) > 1:
+                    results[tag]["offline_context_return_per_eval_seed"] = [float(x) for x in off]
         ids, ctx = offline_trajectory_contexts(agent, all_data, n_offline_contexts, seed=seed)
         arrays["offline_task_ids"], arrays["offline_contexts"] = ids, ctx
     arrays["offline_is_test"] = np.isin(ids, fam.test_tasks)

@@ -448,4 +448,4 @@ def train_and_evaluate(cfg: TrainConfig, run_dir: str, offline: bool = True, pro
         check_new(cfg)
     Trainer(cfg, run_dir, resume=resume).fit(progress=progress)
     with RunLock(run_dir):  # still this run's one writer while it meta-tests (``sweep --plan``: running)
-        return evaluation.evaluate_run(run_dir, offline=offline)
+        return evaluation.evaluate_run(run_dir, offline=offline, eval_seeds=cfg.eval_seeds)
