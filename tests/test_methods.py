@@ -325,6 +325,10 @@ def test_evaluate_with_several_eval_seeds_is_the_mean_of_one_seed_runs(data_file
     assert len(set(got["return_per_eval_seed"])) > 1  # the seeds do differ: the mean is not one seed's
     assert main(["evaluate", run, "--eval-seeds", "2"]) == 0
     assert "over eval seeds" in capsys.readouterr().out
+    from tcmrl.train import train_and_evaluate  # a sweep's final meta-test takes the config's eval_seeds
+
+    assert train_and_evaluate(_cfg(data_file, "tcmrl", steps=3, eval_seeds=2), str(tmp_path / "s"),
+                              offline=False)["eval_seeds"] == [0, 1]
 
 
 def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):

@@ -339,6 +339,10 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
                      p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
     md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
     md += _difference_notes(main)
+    n_seeds = sorted({len(r["res"].get("eval_seeds", [0])) for rs in main.values() for r in rs})
+    md += ["", f"A run's return is the mean over {' or '.join(map(str, n_seeds))} evaluation seed(s) "
+           "(`tcmrl evaluate --eval-seeds`)" + ("; the runs differ in this, so compare them with care."
+                                                if len(n_seeds) > 1 else ".")]
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
     return md
