@@ -79,7 +79,11 @@ def test_every_method_resumes_loads_evaluates_and_round_trips(method, data_file,
         for (k, v), (_, w) in zip(mod.state_dict().items(), full.agent.modules()[name].state_dict().items()):
             assert torch.equal(v, w), (name, k)
     res = evaluate_run(str(tmp_path / "full"), splits=("test",), offline=True)
-    assert np.isfinite(res["ood"]["return"]) and np.isfinite(res["ood"]["offline_context_return"])
+    assert np.isfinite(res["ood"]["return"])
+    if full.method.offline_contexts:
+        assert np.isfinite(res["ood"]["offline_context_return"])
+    else:  # no context from an offline trajectory (ANOLE): the protocol is skipped, not given a noise number
+        assert "offline_context_return" not in res["ood"]
     # the landscape leaves the method's own state (ER-TRL's GAN) untouched
     before = {k: v.clone() for k, v in full.method.state_dict().items()}
     files = {p: p.read_bytes() for p in (tmp_path / "full").iterdir() if p.is_file()}

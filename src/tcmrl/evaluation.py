@@ -218,7 +218,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
             arrays[f"{tag}_task_ids"] = runs[0]["task_ids"]
             arrays[f"{tag}_episode_contexts"] = runs[0]["episode_contexts"]
             arrays[f"{tag}_episode_returns"] = runs[0]["episode_returns"]
-            if offline:
+            if offline and agent.method.offline_contexts:
                 off = [offline_context_test(agent, fam, np.asarray(ids), all_data, seed=s)["final_return"].mean()
                        for s in seeds]
                 results[tag]["offline_context_return"] = float(np.mean(off))

@@ -191,6 +191,7 @@ class ANOLE(ContextMethod):
     name, paper_name = "anole", "ANOLE"
     Config = ANOLEConfig
     encoder_trained_by_loss = False  # no transition encoder: the table is the context
+    offline_contexts = False  # an offline trajectory gives no table row (the untrained encoder's is noise)
     defaults = dict(latent=5)
     no_result_families = {f: "tasks share one reward function: a preference carries no task information"
                           for f in SHARED_REWARD}

@@ -26,6 +26,9 @@ sweeps and the report, which never name a method):
                           (CORRO: the paper reports the better of its two negative generators)
 ``no_result_families``    (optional) {family: why}: families where the method cannot run faithfully; the
                           report prints the reason in its cells instead of a number (ANOLE: shared rewards)
+``offline_contexts``      False where a context cannot come from an offline trajectory (ANOLE: its contexts
+                          are a table of the training tasks), so ``evaluate --offline`` skips that protocol
+                          and the report prints n/a
 
 Hooks with defaults (override where the method needs them; BASELINES.md §1 numbers them E1-E10):
 
@@ -144,6 +147,7 @@ class ContextMethod(nn.Module):
     no_result_families: dict[str, str] = {}
     best_of_variants: tuple[str, ...] = ()
     encoder_trained_by_loss = True
+    offline_contexts = True
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""
