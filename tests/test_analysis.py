@@ -97,7 +97,7 @@ def test_sweep_local_and_report(tiny_sweep):
     rows = open(out / "runs" / "report" / "table2.csv").read().splitlines()
     assert rows[0].startswith("family,method,seeds") and len(rows) == 3
     assert "## Online contexts: task identification" in text
-    assert "A run's return is the mean over 1 evaluation seed(s)" in text
+    assert "A run's return is the mean over 5 evaluation seed(s)" in text  # the default eval_seeds
     for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "online_contexts.csv"):
         assert os.path.exists(out / "runs" / "report" / f), f
     # a second sweep skips finished trials

@@ -317,7 +317,7 @@ def test_evaluate_with_several_eval_seeds_is_the_mean_of_one_seed_runs(data_file
 
     run = str(tmp_path / "r")
     Trainer(_cfg(data_file, "tcmrl", steps=5), run).fit(progress=False)
-    one = [evaluate_run(run, seed=s, splits=("test",), offline=True)["ood"] for s in (3, 4, 5)]
+    one = [evaluate_run(run, seed=s, splits=("test",), offline=True, eval_seeds=1)["ood"] for s in (3, 4, 5)]
     res = evaluate_run(run, seed=3, splits=("test",), offline=True, eval_seeds=3)
     got = res["ood"]
     assert res["eval_seeds"] == [3, 4, 5]
@@ -345,7 +345,7 @@ def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
 
     run = str(tmp_path / "r")
     Trainer(_cfg(data_file, "tcmrl", steps=5), run).fit(progress=False)
-    res = evaluate_run(run, splits=("test",))["ood"]
+    res = evaluate_run(run, splits=("test",), eval_seeds=1)["ood"]  # the loop below is evaluation seed 0
     fam = get_family("point-robot")
     ids = fam.test_tasks
     policy = tcmrl.load_run(run)  # what a user writes: Algorithm 2 by hand, 2 adaptation episodes + 1

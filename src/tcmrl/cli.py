@@ -450,7 +450,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=SEED, default=0)
     ev.add_argument("--eval-seeds", type=_int_in(1, 1000), metavar="K",
                     help="repeat every protocol with the seeds SEED..SEED+K-1 and report their mean "
-                         "(default: the config's eval_seeds, 1)")
+                         "(default: the config's eval_seeds, 5)")
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")

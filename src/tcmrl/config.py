@@ -88,8 +88,10 @@ class TrainConfig:
     adapt_episodes: int = 2  # adaptation episodes before the deterministic evaluation rollout
     explore_steps: int = -1  # t_r random-action steps at the start of each task; -1 = one horizon
     # the final meta-test repeats with this many evaluation seeds (seed, seed+1, ...) and reports their mean:
-    # with 20 test tasks one seed's exploration episode can move a return by ~5 (docs/results.md, session 9)
-    eval_seeds: int = 1
+    # with 20 test tasks one seed's exploration episode moved ER-TRL's return by 4.5 (docs/results.md,
+    # session 9). A runtime field: a run saved without it is evaluated with today's default, and
+    # eval/results.json records the seeds used
+    eval_seeds: int = 5
     # -- bookkeeping -------------------------------------------------------------------------
     log_every: int = 100
     checkpoint_every: int = 2_000
