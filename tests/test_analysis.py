@@ -295,6 +295,8 @@ def test_report_names_config_differences_within_a_cell():
     assert config_differences([{"cfg": {}}, {"cfg": {"enc_out": "tanh"}}]) == ["enc_out"]
     assert config_differences([{"cfg": {}}, {"cfg": {"enc_out": "linear"}}]) == []
     assert config_differences(runs[:1]) == []
+    # how a run was saved and evaluated is not what it computed (the eval seeds used are in results.json)
+    assert config_differences([{"cfg": {"eval_seeds": 1, "checkpoint_every": 500}}, {"cfg": {}}]) == []
 
 
 def test_paper_table3_full_column_is_table2_tcmrl():

@@ -143,7 +143,9 @@ def config_differences(runs: list[dict]) -> list[str]:
         return {**{k: v for k, v in d.items() if k != "method_config"}, **d["method_config"]}
 
     cfgs = [flat(r["config"] if "config" in r else config_from_dict(r["cfg"], "run config")) for r in runs]
-    keys = sorted(set().union(*cfgs) - {"seed", "device", "wandb_project"})  # where it ran changes no result field
+    # where it ran and how often it saved change no result; the evaluation seeds actually used are in each
+    # results.json (the report's eval-seed line), whatever the config asked
+    keys = sorted(set().union(*cfgs) - {"seed", "device", "wandb_project", "checkpoint_every", "eval_seeds"})
     return [k for k in keys if len({json.dumps(c.get(k), sort_keys=True) for c in cfgs}) > 1]
 
 
