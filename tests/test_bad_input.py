@@ -62,6 +62,8 @@ def ctx(tmp_path_factory):
         if (target / "eval" / "results.json.new").exists():
             os.replace(target / "eval" / "results.json.new", target / "eval" / "results.json")
     shutil.copytree(done, d / "npz-object")
+    shutil.copytree(run, d / "eval-blocked")  # a file where evaluate writes its eval/ directory
+    (d / "eval-blocked" / "eval").write_text("x")
     np.savez(d / "npz-object" / "eval" / "contexts.npz", offline_contexts=np.array([{"a": 1}], dtype=object))
     return {"d": str(d), "data": data, "run": run, "done": done}
 
@@ -142,6 +144,7 @@ CASES = [  # (argv, a piece of the one-line message)
     (TRAIN + ["--set", "device=tpu"], "field 'device' must be auto, cpu, cuda or cuda:N"),
     (["evaluate", "{run}", "--device", "cuda:x"], "--device: must be auto, cpu, cuda or cuda:N"),
     (["evaluate", "{run}", "--eval-seeds", "0"], "--eval-seeds: must be in [1, 1000), got 0"),
+    (["evaluate", "{d}/eval-blocked"], "eval-blocked/eval: cannot use as the run's eval directory (it exists and is"),
     (["bench", "train", "--device", "mps"], "--device: must be auto, cpu, cuda or cuda:N"),
     (["bench", "overhead", "--rounds", "0"], "--rounds: must be in [1"),
     (["quickstart", "--out", "{d}/afile"], "afile"),

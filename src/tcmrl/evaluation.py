@@ -176,7 +176,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     from tcmrl.data import TaskData, load
     from tcmrl.envs import get_family
     from tcmrl.errors import ConfigError
-    from tcmrl.files import atomic_path, write_json
+    from tcmrl.files import atomic_path, ensure_dir, write_json
     from tcmrl.nets import matmul_precision
 
     agent = Agent.load(run_dir, device)
@@ -187,7 +187,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     seeds = [seed + k for k in range(n_seeds)]
     fam = get_family(cfg.family, **read_split(run_dir, cfg))
     out_dir = os.path.join(run_dir, "eval")
-    os.makedirs(out_dir, exist_ok=True)
+    ensure_dir(out_dir, "the run's eval directory")
     results = {"run": os.path.realpath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
