@@ -671,6 +671,13 @@ def test_gentle_unit_cases():
     cfg = make_train_config("point-robot", "gentle", preset="tiny")
     m = get_method("gentle")(cfg, 2, 2)
     M = m.cfg.n_members
+    # the ensemble's width is the family's net size n (the source's hidden_size=net_size): 64 on the point robot,
+    # 256 on cheetah, unless dyn_hidden says otherwise
+    for family, n in (("point-robot", 64), ("cheetah-vel", 256)):
+        g = get_method("gentle")(make_train_config(family, "gentle"), 2, 2)
+        assert [w.shape[-1] for w in g.dynamics.weights] == [n, n, n, 3]
+    wide = make_train_config("point-robot", "gentle", preset="tiny", dyn_hidden=32)
+    assert get_method("gentle")(wide, 2, 2).dynamics.weights[0].shape[-1] == 32
     # members that output constants relabel to their mean: (r, Δs) = c_m, so s' = s + mean_m c_m
     with torch.no_grad():
         m.dynamics.weights[-1].zero_()

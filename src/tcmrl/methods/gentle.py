@@ -3,7 +3,8 @@ learned dynamics, with the current policy's actions and those of other tasks (BA
 ``rlkit/torch/algo/gentle.py``, ``pretrain_dynamics.py``, ``rlkit/torch/networks.py::EnsembleDynamicsModel``).
 
 Pretraining (E4): one ``n_members``-member ensemble per training task, (s, a) -> (r, Δs), s' = s + Δs, Swish,
-``dyn_layers`` x ``dyn_hidden``, per-layer L2 decay [2.5e-5, 5e-5, 7.5e-5, 7.5e-5]; MSE summed over members,
+``dyn_layers`` x ``dyn_hidden`` (0 = the family's net size n, as the source's ``hidden_size=net_size``: 64 on
+the point robots, 256 elsewhere), per-layer L2 decay [2.5e-5, 5e-5, 7.5e-5, 7.5e-5]; MSE summed over members,
 bootstrap indices per member, Adam 1e-3, batch 256, a holdout of 20% (at most 1000) per task; each task's
 ensemble stops on its own (MBPO's rule, ``track_best``) once none of its members has improved its holdout MSE
 by > 1% for ``dyn_patience`` epochs, each member keeping its best weights; pretraining ends when every task has
@@ -53,7 +54,7 @@ class GENTLEConfig:
     pool_per_task: int = 2560
     dec_hidden: int = 0  # 0 = the encoder's width
     n_members: int = 7
-    dyn_hidden: int = 256
+    dyn_hidden: int = 0  # 0 = the encoder's width n (pretrain_dynamics.py: hidden_size=net_size)
     dyn_layers: int = 3
     dyn_lr: float = 1e-3
     dyn_batch: int = 256
@@ -65,10 +66,12 @@ class GENTLEConfig:
     def check(self) -> None:
         from tcmrl.errors import ConfigError
 
-        for k in ("ctx_size", "refresh_every", "pool_per_task", "n_members", "dyn_hidden", "dyn_layers", "dyn_batch",
+        for k in ("ctx_size", "refresh_every", "pool_per_task", "n_members", "dyn_layers", "dyn_batch",
                   "dyn_patience", "dyn_max_epochs"):
             if getattr(self, k) < 1:
                 raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(self, k)}")
+        if self.dec_hidden < 0 or self.dyn_hidden < 0:
+            raise ConfigError("config fields 'dec_hidden' and 'dyn_hidden' must be >= 0 (0 = the encoder's width)")
         if not 0 <= self.real_ratio <= 1 or not 0 < self.dyn_holdout < 1:
             raise ConfigError("config fields 'real_ratio' must be in [0, 1] and 'dyn_holdout' in (0, 1)")
 
@@ -156,9 +159,9 @@ class GENTLE(ContextMethod):
 
         m = self.cfg
         self.n_train = len(get_family(cfg.family).train_tasks)
-        width = m.dec_hidden or cfg.enc_hidden or cfg.hidden
-        self.dec = mlp(obs_dim + act_dim + self.latent, 1 + obs_dim, width, 3)
-        self.dynamics = DynamicsEnsemble(self.n_train, m.n_members, obs_dim, act_dim, m.dyn_hidden, m.dyn_layers)
+        n = cfg.enc_hidden or cfg.hidden  # the source's net_size
+        self.dec = mlp(obs_dim + act_dim + self.latent, 1 + obs_dim, m.dec_hidden or n, 3)
+        self.dynamics = DynamicsEnsemble(self.n_train, m.n_members, obs_dim, act_dim, m.dyn_hidden or n, m.dyn_layers)
         self.register_buffer("dyn_epoch", torch.zeros((), dtype=torch.long))
         self.register_buffer("dyn_done", torch.zeros((), dtype=torch.bool))
         self.register_buffer("dyn_best", torch.full((self.n_train * m.n_members,), float("inf")))
