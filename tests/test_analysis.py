@@ -98,6 +98,7 @@ def test_sweep_local_and_report(tiny_sweep):
     assert rows[0].startswith("family,method,seeds") and len(rows) == 3
     assert "## Online contexts: task identification" in text
     assert "A run's return is the mean over 5 evaluation seed(s)" in text  # the default eval_seeds
+    assert "RL backbone: brac_sac in every run." in text and text.count(", backbone brac_sac)") == 4
     for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "online_contexts.csv"):
         assert os.path.exists(out / "runs" / "report" / f), f
     # a second sweep skips finished trials
@@ -338,6 +339,17 @@ def test_report_says_why_a_method_has_no_number_in_a_family(tmp_path):
     md = "\n".join(table2_returns_section(ReportContext([], {("point-robot-wind", "anole"): [run]}, str(tmp_path))))
     assert "| point-robot-wind | anole | 1 | | n/a: tasks share one reward function" in md
     assert "| ANOLE" not in md  # ANOLE is registered: no paper-only row for it
+
+
+def test_report_says_which_backbone_each_run_used(tmp_path):
+    from tcmrl.analysis.report import _backbone_note
+    from tcmrl.config import make_train_config
+
+    run = lambda m, v="full": {"config": make_train_config("point-robot", m, variant=v)}  # noqa: E731
+    assert _backbone_note({("point-robot", "focal"): [run("focal")], ("point-robot", "gentle"): [run("gentle")]}) \
+        == "RL backbone: brac_sac in every run."
+    mixed = {("point-robot", "focal"): [run("focal")], ("point-robot", "gentle"): [run("gentle", "faithful")]}
+    assert _backbone_note(mixed) == "RL backbone: brac_sac for focal; td3bc for gentle."
 
 
 def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():

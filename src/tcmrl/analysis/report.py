@@ -345,9 +345,21 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
     md += ["", f"A run's return is the mean over {' or '.join(map(str, n_seeds))} evaluation seed(s) "
            "(`tcmrl evaluate --eval-seeds`)" + ("; the runs differ in this, so compare them with care."
                                                 if len(n_seeds) > 1 else ".")]
+    md += [_backbone_note(main)]
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
     return md
+
+
+def _backbone_note(main: dict) -> str:
+    """Which RL backbone the runs of Table 2 used (issue 12: GENTLE can run on its own TD3+BC)."""
+    used = defaultdict(set)
+    for (_, method), rs in main.items():
+        for r in rs:
+            used[getattr(r["config"], "backbone", "brac_sac")].add(method)
+    if len(used) == 1:
+        return f"RL backbone: {next(iter(used))} in every run."
+    return "RL backbone: " + "; ".join(f"{b} for {', '.join(sorted(ms))}" for b, ms in sorted(used.items())) + "."
 
 
 def _paper_only_rows(families: list[str], shown: set[str]) -> list[str]:
@@ -579,8 +591,10 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
         md += section(ctx)
     prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
     swept = lambda r: "".join(f", {k}={v}" for k, v in r["swept"].items())  # noqa: E731
+    bb = lambda r: r["cfg"].get("backbone", "brac_sac")  # noqa: E731
     md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
-                                 f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)})" for r in runs]
+                                 f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)}, backbone {bb(r)})"
+                                 for r in runs]
     path = os.path.join(out_dir, "report.md")
     with atomic_open(path) as fh:
         fh.write("\n".join(md) + "\n")
