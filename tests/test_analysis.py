@@ -432,6 +432,16 @@ def test_report_adds_the_best_of_corros_negative_generators(tmp_path):
     md = "\n".join(_method_tables(runs, str(tmp_path)))
     assert "## Ablations of CORRO" in md and "| point-robot | rr | 2 |" in md
     assert "| point-robot | best of full, rr: rr | 2 | -5.25" in md
+    # Table 2 has the `full` row and, beside the paper's CORRO cell, the better variant's row
+    from tcmrl.analysis.report import ReportContext, table2_returns_section
+
+    for r in runs:
+        r["res"]["step"] = 10
+        r["res"]["ood"]["random_policy_return"] = -20.0
+    main = {("point-robot", "corro"): [r for r in runs if r["variant"] == "full"]}
+    md = "\n".join(table2_returns_section(ReportContext(runs, main, str(tmp_path))))
+    assert "| point-robot | corro | 2 | 10 | -6.25" in md
+    assert "| point-robot | corro (best of full, rr: rr) | 2 | 10 | -5.25" in md and md.count("-5.82 ± 0.50") == 2
 
 
 def test_archived_runs_report_without_checkpoints_or_dataset(tiny_sweep, tmp_path):

@@ -329,16 +329,18 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
         if why:  # the method cannot be run faithfully here: say why instead of printing a number
             md.append(f"| {family} | {method} | {len(rs)} | | n/a: {why} | {pf(p_ood)} | n/a | {pf(p_id)} | | |")
             continue
-        ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
-        rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
-        steps = sorted({r["res"]["step"] for r in rs})
-        off = "n/a"
-        if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
-            off = " / ".join(fmt(*mean_ci([r["res"][t]["offline_context_return"] for r in rs])) for t in ("ood", "id"))
-        md.append(f"| {family} | {method} | {len(rs)} | {'/'.join(map(str, steps))} | {fmt(*ood)} | {pf(p_ood)} | "
-                  f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} | {off} |")
-        rows.append([family, method, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
-                     p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
+        md.append(_table2_row(family, method, rs, p_ood, p_id, rows))
+        cls = get_method(method)
+        if cls.best_of_variants:  # the paper's row of this method: the better of its variants (CORRO, App. I.2)
+            have = defaultdict(list)
+            for r in ctx.runs:
+                if r["cfg"]["family"] == family and r["cfg"]["method"] == method and r["default_swept"] \
+                        and r["variant"] in cls.best_of_variants:
+                    have[r["variant"]].append(r)
+            if len(have) > 1:
+                best = max(have, key=lambda v: np.mean([r["res"]["ood"]["return"] for r in have[v]]))
+                label = f"{method} (best of {', '.join(cls.best_of_variants)}: {best})"
+                md.append(_table2_row(family, label, have[best], p_ood, p_id, rows))
     md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
     md += _difference_notes(main)
     n_seeds = sorted({len(r["res"].get("eval_seeds", [0])) for rs in main.values() for r in rs})
@@ -349,6 +351,20 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
     return md
+
+
+def _table2_row(family: str, label: str, rs: list[dict], p_ood, p_id, rows: list) -> str:
+    """One row of Table 2 (and its CSV row, appended to ``rows``)."""
+    ood, id_ = mean_ci([r["res"]["ood"]["return"] for r in rs]), mean_ci([r["res"]["id"]["return"] for r in rs])
+    rnd = np.mean([r["res"]["ood"]["random_policy_return"] for r in rs])
+    steps = sorted({r["res"]["step"] for r in rs})
+    off = "n/a"
+    if all("offline_context_return" in r["res"][t] for r in rs for t in ("ood", "id")):
+        off = " / ".join(fmt(*mean_ci([r["res"][t]["offline_context_return"] for r in rs])) for t in ("ood", "id"))
+    rows.append([family, label, len(rs), ood[0], ood[1], id_[0], id_[1], rnd,
+                 p_ood[0] if p_ood else "", p_id[0] if p_id else ""])
+    return (f"| {family} | {label} | {len(rs)} | {'/'.join(map(str, steps))} | {fmt(*ood)} | {pf(p_ood)} | "
+            f"{fmt(*id_)} | {pf(p_id)} | {rnd:.2f} | {off} |")
 
 
 def _backbone_note(main: dict) -> str:
