@@ -99,6 +99,12 @@ def test_sweep_local_and_report(tiny_sweep):
     assert "## Online contexts: task identification" in text
     assert "A run's return is the mean over 5 evaluation seed(s)" in text  # the default eval_seeds
     assert "RL backbone: brac_sac in every run." in text and text.count(", backbone brac_sac)") == 4
+    from tcmrl.cli import main
+
+    blocker = out / "a-file"
+    blocker.write_text("keep")
+    assert main(["report", runs[0], "--out", str(blocker)]) == 2  # --out is a file: one line, nothing overwritten
+    assert blocker.read_text() == "keep"
     for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "online_contexts.csv"):
         assert os.path.exists(out / "runs" / "report" / f), f
     # a second sweep skips finished trials

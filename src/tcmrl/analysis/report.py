@@ -26,7 +26,7 @@ from tcmrl.analysis.contexts import context_metrics, online_context_identificati
 from tcmrl.config import config_from_dict, make_train_config, read_json_object
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
-from tcmrl.files import atomic_open
+from tcmrl.files import atomic_open, ensure_dir
 from tcmrl.methods import DEFAULT_METHOD, METHODS, get_method
 from tcmrl.paper import table2_returns, table6_simbelief, table9_dataset_returns
 
@@ -595,7 +595,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     runs = load_runs(paths)
     if not runs:
         raise ConfigError("report: no runs given")
-    os.makedirs(out_dir, exist_ok=True)
+    ensure_dir(out_dir, "the report's --out directory")
     main = defaultdict(list)
     for r in runs:
         if r["variant"] == "full" and r["default_swept"]:
