@@ -287,6 +287,11 @@ def _method_tables(runs: list[dict], out_dir: str) -> list[str]:
     return md
 
 
+def _best_variant(have: dict) -> str:
+    """Of {variant: runs}, the variant with the higher mean OOD return."""
+    return max(have, key=lambda v: np.mean([r["res"]["ood"]["return"] for r in have[v]]))
+
+
 def _best_of_variants_rows(cls, groups: dict) -> list[str]:
     """The method's row as the paper reports it: per family, the variant (of ``best_of_variants``) with the
     higher mean OOD return (CORRO: the better of its CVAE and RR negatives), beside the paper's Table 2 cell."""
@@ -296,7 +301,7 @@ def _best_of_variants_rows(cls, groups: dict) -> list[str]:
         have = {v: rs for (f, v), rs in groups.items() if f == family and v in cls.best_of_variants}
         if len(have) < 2:
             continue
-        best = max(have, key=lambda v: np.mean([r["res"]["ood"]["return"] for r in have[v]]))
+        best = _best_variant(have)
         rs = have[best]
         ood, id_ = (mean_ci([r["res"][t]["return"] for r in rs]) for t in ("ood", "id"))
         p_ood, p_id = (paper.get((paper_family(family), t, cls.paper_name)) for t in ("ood", "id"))
@@ -338,7 +343,7 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
                         and r["variant"] in cls.best_of_variants:
                     have[r["variant"]].append(r)
             if len(have) > 1:
-                best = max(have, key=lambda v: np.mean([r["res"]["ood"]["return"] for r in have[v]]))
+                best = _best_variant(have)
                 label = f"{method} (best of {', '.join(cls.best_of_variants)}: {best})"
                 md.append(_table2_row(family, label, have[best], p_ood, p_id, rows))
     md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
@@ -372,7 +377,7 @@ def _backbone_note(main: dict) -> str:
     used = defaultdict(set)
     for (_, method), rs in main.items():
         for r in rs:
-            used[getattr(r["config"], "backbone", "brac_sac")].add(method)
+            used[r["config"].backbone].add(method)
     if len(used) == 1:
         return f"RL backbone: {next(iter(used))} in every run."
     return "RL backbone: " + "; ".join(f"{b} for {', '.join(sorted(ms))}" for b, ms in sorted(used.items())) + "."
