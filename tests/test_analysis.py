@@ -414,13 +414,15 @@ def test_iqm_and_probability_of_improvement_against_loops():
 def test_table8_shows_pretraining_apart_from_rl(tmp_path):
     from tcmrl.analysis.report import ReportContext, table8_cost_section
 
-    res = {"ood": {"test_time_s": 1.5}}
+    res = {"ood": {"test_time_s": 1.5}, "torch_threads": 1}
+    old = {"ood": {"test_time_s": 0.5}}  # a results.json from before the thread count was recorded
     main = {("point-robot", "corro"): [{"summary": {"steps_per_s": 3.0, "train_time_s": 100.0, "pretrain_steps": 400,
                                                     "pretrain_time_s": 12.0}, "res": res}],
-            ("point-robot", "focal"): [{"summary": {"steps_per_s": 4.0, "train_time_s": 80.0}, "res": res}]}
+            ("point-robot", "focal"): [{"summary": {"steps_per_s": 4.0, "train_time_s": 80.0}, "res": r}
+                                       for r in (res, {**res, "torch_threads": 2}, old)]}
     md = "\n".join(table8_cost_section(ReportContext([], main, str(tmp_path))))
-    assert "| point-robot | corro | 1 | 3.00 | 100 | 400, 12 | 1.50 |" in md
-    assert "| point-robot | focal | 1 | 4.00 | 80 | none | 1.50 |" in md
+    assert "| point-robot | corro | 1 | 3.00 | 100 | 400, 12 | 1.50 (1) |" in md
+    assert "| point-robot | focal | 3 | 4.00 | 80 | none | 1.17 (1-2, ?) |" in md
 
 
 def test_report_adds_the_best_of_corros_negative_generators(tmp_path):

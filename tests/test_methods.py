@@ -329,6 +329,19 @@ def test_evaluate_with_several_eval_seeds_is_the_mean_of_one_seed_runs(data_file
     assert len(set(got["return_per_eval_seed"])) > 1  # the seeds do differ: the mean is not one seed's
     assert main(["evaluate", run, "--eval-seeds", "2"]) == 0
     assert "over eval seeds" in capsys.readouterr().out
+    before = torch.get_num_threads()
+    try:  # the timings' thread count is chosen and recorded; it changes the wall time, not the returns
+        by_threads = {}
+        for t in (1, 2):
+            assert main(["evaluate", run, "--eval-seeds", "2", "--threads", str(t)]) == 0
+            by_threads[t] = json.load(open(f"{run}/eval/results.json"))
+            assert by_threads[t]["torch_threads"] == t
+        assert by_threads[1]["ood"]["return"] == pytest.approx(by_threads[2]["ood"]["return"], abs=1e-4)
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(SystemExit) as bad:
+        main(["evaluate", run, "--threads", "0"])
+    assert bad.value.code == 2 and "--threads" in capsys.readouterr().err
     from tcmrl.train import train_and_evaluate  # a sweep's final meta-test takes the config's eval_seeds
 
     assert train_and_evaluate(_cfg(data_file, "tcmrl", steps=3, eval_seeds=2), str(tmp_path / "s"),

@@ -196,7 +196,7 @@ def cmd_evaluate(args) -> int:
     from tcmrl.evaluation import evaluate_run
 
     res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data, device=args.device,
-                       eval_seeds=args.eval_seeds)
+                       eval_seeds=args.eval_seeds, threads=args.threads)
     for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
         r = res[tag]
         curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
@@ -454,6 +454,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")
+    ev.add_argument("--threads", type=_int_in(1, 1024), metavar="N",
+                    help="torch CPU threads (default: the config's torch_threads, else torch's); the test time "
+                         "in results.json is measured with them and recorded beside it")
     ev.set_defaults(func=cmd_evaluate)
 
     ro = sub.add_parser("rollout", help="act with a trained run in chosen tasks and print each episode's return")

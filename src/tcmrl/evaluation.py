@@ -160,8 +160,12 @@ def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> tor
 
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
                  n_offline_contexts: int = 10, data: str | None = None, device=None,
-                 eval_seeds: int | None = None) -> dict:
+                 eval_seeds: int | None = None, threads: int | None = None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
+
+    ``threads``: torch's CPU threads for it (default: the config's ``torch_threads`` when set, else the
+    process's); the count is recorded beside the timings, which depend on it: beside two busy training lanes
+    a 2-thread meta-test of a point robot took 5-10x the wall time of a 1-thread one.
 
     With ``eval_seeds`` k (default: the config's) every protocol runs with the seeds seed, ..., seed+k-1 and
     the returns, per-task returns and adaptation curves are their means (``return_per_eval_seed`` lists each
@@ -181,6 +185,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
 
     agent = Agent.load(run_dir, device)
     cfg = agent.cfg
+    if threads or cfg.torch_threads:
+        torch.set_num_threads(threads or cfg.torch_threads)
     n_seeds = cfg.eval_seeds if eval_seeds is None else eval_seeds
     if n_seeds < 1:
         raise ConfigError(f"eval_seeds must be >= 1, got {n_seeds}")
@@ -191,7 +197,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     results = {"run": os.path.realpath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
-               "eval_seeds": seeds, "device": str(agent.device)}
+               "eval_seeds": seeds, "device": str(agent.device),
+               "torch_threads": torch.get_num_threads()}
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")

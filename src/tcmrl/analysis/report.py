@@ -520,8 +520,8 @@ def table8_cost_section(ctx: ReportContext) -> list[str]:
     """Table 8: cost per run on this machine."""
     main, md = ctx.main, []
     md += ["", "## Table 8: cost per run (this machine)", "",
-           "| family | method | seeds | train steps/s | train time (s) | pretraining (steps, s) | test time (s, OOD) "
-           "| peak RSS (GiB) |",
+           "| family | method | seeds | train steps/s | train time (s) | pretraining (steps, s) "
+           "| test time (s, OOD; threads) | peak RSS (GiB) |",
            "|---|---|---|---|---|---|---|---|"]
     for (family, method), rs in sorted(main.items()):
         sps = np.mean([r["summary"].get("steps_per_s", np.nan) for r in rs])
@@ -532,8 +532,21 @@ def table8_cost_section(ctx: ReportContext) -> list[str]:
         if any("pretrain_steps" in r["summary"] for r in rs):
             pre = (f"{np.mean([r['summary'].get('pretrain_steps', 0) for r in rs]):.0f}, "
                    f"{np.mean([r['summary'].get('pretrain_time_s', 0) for r in rs]):.0f}")
-        md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {pre} | {et:.2f} | {mem:.2f} |")
+        md.append(f"| {family} | {method} | {len(rs)} | {sps:.2f} | {tt:.0f} | {pre} | {et:.2f} "
+                  f"({_threads_cell(rs)}) | {mem:.2f} |")
+    md += ["", "Test time: wall clock of one evaluation seed's online meta-test of the test tasks (Algorithm 2), "
+           "with the torch threads in brackets (? = not recorded: evaluated before they were); a meta-test this "
+           "small is dominated by per-step overhead, so it depends on the threads and on the machine's load more "
+           "than on the method."]
     return md
+
+
+def _threads_cell(rs: list[dict]) -> str:
+    """The torch thread counts the runs' meta-tests used: "1", "1-2", "?" where a results.json lacks them."""
+    ts = {r["res"].get("torch_threads") for r in rs}
+    known = sorted(t for t in ts if t is not None)
+    cells = [str(known[0]) if len(known) == 1 else f"{known[0]}-{known[-1]}"] if known else []
+    return ", ".join(cells + ["?"] * (None in ts))
 
 
 def table9_datasets_section(ctx: ReportContext) -> list[str]:
