@@ -2,7 +2,7 @@
 # Copy the small, result-bearing files of every evaluated run under RUNS_DIR into evidence/ (committed), so
 # that `tcmrl report evidence/...` and docs/results.md's numbers outlive the machine: runs/ and datasets/ are
 # git-ignored, and in session 8 a machine restart took every run of sessions 4-7 with it.
-# Kept: config.json, split.json, run.json, train_summary.json, metrics.csv/.jsonl, eval/, landscape/
+# Kept: config.json, split.json, run.json, train_summary.json, metrics.csv/.jsonl, eval/, eval-*/, landscape/
 # (what `tcmrl report` and the curves read). Left out: checkpoint.pt, tb/, wandb/, .lock (large or local).
 # Usage: bash scripts/archive_runs.sh [RUNS_DIR=runs/v2] [EVIDENCE_DIR=evidence]   (idempotent; a relative
 # RUNS_DIR is taken from the checkout's root)
@@ -20,8 +20,8 @@ while IFS= read -r res; do
   for f in config.json split.json run.json train_summary.json metrics.csv metrics.jsonl; do
     [ -f "$run/$f" ] && cp -p "$run/$f" "$out/$f.tmp.$$" && mv "$out/$f.tmp.$$" "$out/$f"
   done
-  for d in eval landscape; do
-    [ -d "$run/$d" ] && mkdir -p "$out/$d" && cp -pr "$run/$d/." "$out/$d/"
+  for d in "$run"/eval "$run"/eval-* "$run"/landscape; do  # eval-V/: a test-time variant's meta-test
+    [ -d "$d" ] && mkdir -p "$out/${d##*/}" && cp -pr "$d/." "$out/${d##*/}/"
   done
   n=$((n + 1))
 done < <(find "$src" -path '*/eval/results.json' | sort)

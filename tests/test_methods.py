@@ -134,6 +134,10 @@ def test_method_fields_are_set_like_any_other_and_checked(data_file):
     for cls in METHODS.values():
         cls.check_declarations()
         assert cls.paper_name
+    idaq = get_method("idaq")  # a test-time variant may only touch meta-test fields
+    for bad in ({"full": {}, "native": dict(adapt_episodes=10, lr=1e-3)}, {"full": {}}):
+        with pytest.raises(TypeError, match="test_time_variants: 'native'"):
+            type("Bad", (idaq,), {"variants": bad}).check_declarations()
 
 
 def _method_name_uses(path: pathlib.Path, names: set[str]) -> list[str]:
@@ -488,6 +492,51 @@ def test_idaq_meta_tests_with_training_task_contexts(data_file, tmp_path):
     with pytest.raises(ConfigError, match="training tasks' offline contexts"):
         meta_test(agent, get_family("point-robot"), [0, 1])
     assert make_train_config("point-robot", "idaq", variant="native").adapt_episodes == 10
+
+
+def test_a_test_time_variant_meta_tests_a_full_run_as_training_it_would(data_file, tmp_path, capsys):
+    """IDAQ's ``native`` changes only the meta-test: trained as ``native`` the weights are those of ``full``
+    (in-training evaluation included), and ``evaluate FULL --variant native`` gives the native run's returns,
+    in eval-native/ beside eval/; the report lists it under IDAQ's variants; a variant that changes training,
+    or a non-full run, is refused in one line."""
+    import subprocess
+
+    from tcmrl.analysis.report import load_runs, report
+    from tcmrl.cli import main
+    from tcmrl.evaluation import evaluate_run
+
+    full, native = str(tmp_path / "full"), str(tmp_path / "native")
+    for run, variant in ((full, "full"), (native, "native")):
+        Trainer(_cfg(data_file, "idaq", steps=4, eval_every=2, variant=variant), run).fit(progress=False)
+    a, b = (torch.load(f"{r}/checkpoint.pt", weights_only=True) for r in (full, native))
+    for k in ("encoder", "ac"):
+        assert all(torch.equal(a[k][n], b[k][n]) for n in a[k])
+    want = evaluate_run(native, eval_seeds=2)
+    got = evaluate_run(full, eval_seeds=2, variant="native")
+    assert got["test_time_variant"] == "native" and got["adapt_episodes"] == 10
+    assert len(got["ood"]["adaptation_curve"]) == 11
+    for tag in ("ood", "id"):
+        assert got[tag]["return_per_eval_seed"] == pytest.approx(want[tag]["return_per_eval_seed"])
+    assert os.path.exists(f"{full}/eval-native/contexts.npz") and not os.path.exists(f"{full}/eval")
+    evaluate_run(full, eval_seeds=1)  # eval/ stays the full run's own meta-test
+    runs = load_runs([full])
+    assert [r["variant"] for r in runs] == ["full", "native"] and runs[1]["config"].adapt_episodes == 10
+    md = open(report([full], str(tmp_path / "rep"), tsne=False)).read()
+    assert "## Ablations of IDAQ" in md and "| point-robot | native | 1 |" in md and "eval-native` (idaq, native" in md
+    ev = tmp_path / "evidence"
+    subprocess.run(["bash", str(ROOT / "scripts" / "archive_runs.sh"), str(tmp_path), str(ev)], check=True,
+                   capture_output=True)
+    assert (ev / tmp_path.name / "full" / "eval-native" / "results.json").exists()
+    capsys.readouterr()
+    assert main(["evaluate", native, "--variant", "native"]) == 2  # a native run is not re-varied
+    assert "'full' run" in capsys.readouterr().err
+    tc = str(tmp_path / "t")
+    Trainer(_cfg(data_file, "tcmrl", steps=2), tc).fit(progress=False)
+    for v, msg in (("no-cycl", "changes training"), ("nope", "unknown variant 'nope'")):
+        assert main(["evaluate", tc, "--variant", v]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0]
+    assert not os.path.exists(f"{tc}/eval-no-cycl")
 
 
 # -- ANOLE (BASELINES.md §8) ---------------------------------------------------------------------------

@@ -48,11 +48,15 @@ class Agent:
         return cls(cfg, encoder.to(dev), method.to(dev), ac.to(dev), dev)
 
     @classmethod
-    def load(cls, run_dir: str, device=None) -> Agent:
-        """The agent of ``run_dir`` at its last checkpoint, on ``device`` (default: the run's ``device``)."""
+    def load(cls, run_dir: str, device=None, test_variant: str | None = None) -> Agent:
+        """The agent of ``run_dir`` at its last checkpoint, on ``device`` (default: the run's ``device``);
+        ``test_variant``: configured as that test-time variant of its method (``config.test_time_variant``)."""
+        from tcmrl.config import test_time_variant
         from tcmrl.envs import get_family
 
         cfg = load_config(os.path.join(run_dir, "config.json"))
+        if test_variant is not None:
+            cfg = test_time_variant(cfg, test_variant)
         fam = get_family(cfg.family, **read_split(run_dir, cfg))
         agent = cls.build(cfg, fam.obs_dim, fam.act_dim, device)
         st = read_checkpoint(run_dir, agent.device)

@@ -193,10 +193,10 @@ def _default_method() -> str:
 
 
 def cmd_evaluate(args) -> int:
-    from tcmrl.evaluation import evaluate_run
+    from tcmrl.evaluation import eval_dir_name, evaluate_run
 
     res = evaluate_run(args.run, seed=args.seed, offline=args.offline, data=args.data, device=args.device,
-                       eval_seeds=args.eval_seeds, threads=args.threads)
+                       eval_seeds=args.eval_seeds, threads=args.threads, variant=args.variant)
     for tag, name in (("ood", "test tasks (out-of-distribution)"), ("id", "training tasks (in-distribution)")):
         r = res[tag]
         curve = ", ".join(f"{x:.2f}" for x in r["adaptation_curve"])
@@ -206,7 +206,7 @@ def cmd_evaluate(args) -> int:
             spread = " over eval seeds " + ", ".join(f"{x:.2f}" for x in r["return_per_eval_seed"])
         print(f"{name}: return {r['return']:.2f}{spread} (random policy {r['random_policy_return']:.2f}); "
               f"per-episode [{curve}]{extra}")
-    print(f"wrote {args.run}/eval/results.json and contexts.npz")
+    print(f"wrote {os.path.join(args.run, eval_dir_name(args.variant))}/results.json and contexts.npz")
     return 0
 
 
@@ -454,6 +454,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     ev.add_argument("--offline", action="store_true", help="also the offline-context protocol")
     ev.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     ev.add_argument("--device", type=_device, help=DEVICE_HELP + " (default: the run's)")
+    ev.add_argument("--variant", metavar="V",
+                    help="meta-test the (full) run as its method's test-time variant V (IDAQ: native, its own "
+                         "exploration budget), into RUN/eval-V/; the report lists it as that variant")
     ev.add_argument("--threads", type=_int_in(1, 1024), metavar="N",
                     help="torch CPU threads (default: the config's torch_threads, else torch's); the test time "
                          "in results.json is measured with them and recorded beside it")

@@ -133,6 +133,7 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 # Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may
 # change them (``steps``: to train on; ``checkpoint_every``: a slow run resumed near a deadline may save
 # more often, since a checkpoint never changes what is computed).
+META_TEST_FIELDS = ("adapt_episodes", "explore_steps", "eval_seeds")  # read by meta-testing only
 RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every", "eval_seeds")
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
@@ -247,6 +248,11 @@ def split_fields(method_cls, values: dict, where: str, text: bool = False, lenie
     return train, meth
 
 
+def _check_variant_name(cls, variant: str) -> None:
+    if variant not in cls.variants:
+        raise ConfigError(f"unknown variant '{variant}' of method '{cls.name}' (choose from {', '.join(cls.variants)})")
+
+
 def make_train_config(family: str, method: str = DEFAULT_METHOD, preset: str = "", variant: str = "full",
                       text_overrides: dict | None = None, **overrides) -> TrainConfig:
     """Dataclass defaults <- FAMILY_DEFAULTS[family] <- the method's defaults and family_defaults <-
@@ -259,8 +265,7 @@ def make_train_config(family: str, method: str = DEFAULT_METHOD, preset: str = "
     if preset and preset not in PRESETS:
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
     cls = get_method(method)
-    if variant not in cls.variants:
-        raise ConfigError(f"unknown variant '{variant}' of method '{method}' (choose from {', '.join(cls.variants)})")
+    _check_variant_name(cls, variant)
     train, meth = {}, {}
     for where, values, lenient in (("family defaults", FAMILY_DEFAULTS[family], False),
                                    (f"method '{method}' defaults", cls.resolved_defaults(family), False),
@@ -286,6 +291,22 @@ def with_overrides(cfg: TrainConfig, overrides: dict, where: str, text: bool = F
     check(out)
     check_new(out)
     return out
+
+
+def test_time_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
+    """The config a ``full`` run is meta-tested with as its method's test-time ``variant`` (IDAQ's
+    ``native``): the variant's overrides (meta-test fields only) on the run's config, named after it."""
+    from tcmrl.methods import get_method
+
+    cls = get_method(cfg.method)
+    _check_variant_name(cls, variant)
+    if variant not in cls.test_time_variants:
+        raise ConfigError(f"variant '{variant}' of method '{cfg.method}' changes training, not only the meta-test: "
+                          f"train it (tcmrl train --variant {variant}); test-time variants: "
+                          f"{', '.join(cls.test_time_variants) or 'none'}")
+    if cfg.variant != "full":
+        raise ConfigError(f"a test-time variant is applied to a 'full' run; this run is variant '{cfg.variant}'")
+    return with_overrides(dataclasses.replace(cfg, variant=variant), cls.variants[variant], f"variant '{variant}'")
 
 
 def check_new(cfg: TrainConfig) -> None:

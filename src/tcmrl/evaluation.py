@@ -158,14 +158,20 @@ def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> tor
     return agent.tensor(c).mean(1)
 
 
+def eval_dir_name(test_variant: str | None = None) -> str:
+    """Where a run's meta-test results live: ``eval/``, or ``eval-<variant>/`` for a test-time variant."""
+    return "eval" if test_variant is None else f"eval-{test_variant}"
+
+
 def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline: bool = False,
                  n_offline_contexts: int = 10, data: str | None = None, device=None,
-                 eval_seeds: int | None = None, threads: int | None = None) -> dict:
+                 eval_seeds: int | None = None, threads: int | None = None, variant: str | None = None) -> dict:
     """``tcmrl evaluate``: meta-test a trained run on its test (OOD) and training (ID) tasks.
 
     ``threads``: torch's CPU threads for it (default: the config's ``torch_threads`` when set, else the
     process's); the count is recorded beside the timings, which depend on it: beside two busy training lanes
-    a 2-thread meta-test of a point robot took 5-10x the wall time of a 1-thread one.
+    a 2-thread meta-test of a point robot took 5-10x the wall time of a 1-thread one. ``variant``: meta-test
+    the (``full``) run as its method's test-time variant (IDAQ's ``native`` budget), into ``eval-<variant>/``.
 
     With ``eval_seeds`` k (default: the config's) every protocol runs with the seeds seed, ..., seed+k-1 and
     the returns, per-task returns and adaptation curves are their means (``return_per_eval_seed`` lists each
@@ -183,7 +189,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     from tcmrl.files import atomic_path, ensure_dir, write_json
     from tcmrl.nets import matmul_precision
 
-    agent = Agent.load(run_dir, device)
+    agent = Agent.load(run_dir, device, test_variant=variant)
     cfg = agent.cfg
     if threads or cfg.torch_threads:
         torch.set_num_threads(threads or cfg.torch_threads)
@@ -192,13 +198,15 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
         raise ConfigError(f"eval_seeds must be >= 1, got {n_seeds}")
     seeds = [seed + k for k in range(n_seeds)]
     fam = get_family(cfg.family, **read_split(run_dir, cfg))
-    out_dir = os.path.join(run_dir, "eval")
+    out_dir = os.path.join(run_dir, eval_dir_name(variant))
     ensure_dir(out_dir, "the run's eval directory")
     results = {"run": os.path.realpath(run_dir), "family": cfg.family, "method": cfg.method, "seed": cfg.seed,
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
                "eval_seeds": seeds, "device": str(agent.device),
                "torch_threads": torch.get_num_threads()}
+    if variant is not None:  # a 'full' run meta-tested as a test-time variant: results in eval-<variant>/
+        results["test_time_variant"] = variant
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")

@@ -175,13 +175,14 @@ def make_loggers(run_dir: str, purge_after: int | None = None, tensorboard: bool
 def final_metrics(results: dict) -> dict[str, float]:
     """The headline numbers of an ``evaluate_run`` result, by TensorBoard tag."""
     out = {}
+    sfx = f"_{results['test_time_variant']}" if results.get("test_time_variant") else ""  # beside, not over, eval/
     for tag in ("ood", "id"):
         r = results.get(tag)
         if r:
-            out[f"eval/final_return_{tag}"] = r["return"]
-            out[f"eval/random_policy_return_{tag}"] = r["random_policy_return"]
+            out[f"eval/final_return_{tag}{sfx}"] = r["return"]
+            out[f"eval/random_policy_return_{tag}{sfx}"] = r["random_policy_return"]
             if "offline_context_return" in r:
-                out[f"eval/offline_context_return_{tag}"] = r["offline_context_return"]
+                out[f"eval/offline_context_return_{tag}{sfx}"] = r["offline_context_return"]
     return out
 
 
@@ -198,7 +199,8 @@ def log_final(run_dir: str, results: dict, wandb_project: str = "") -> None:
     log = make_loggers(run_dir, wandb_project=wandb_project, files=False)
     try:
         log.log(int(results["step"]), metrics)
-        log.text("final meta-test", f"step {results['step']}, eval seed {results.get('eval_seed', 0)}\n\n"
+        name = "final meta-test" + (f" ({results['test_time_variant']})" if results.get("test_time_variant") else "")
+        log.text(name, f"step {results['step']}, eval seed {results.get('eval_seed', 0)}\n\n"
                  + "\n".join(rows))
         log.summary(metrics)
     finally:

@@ -23,9 +23,10 @@ import numpy as np
 
 from tcmrl.agent import RUN_INFO
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
-from tcmrl.config import config_from_dict, make_train_config, read_json_object
+from tcmrl.config import config_from_dict, make_train_config, read_json_object, test_time_variant
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
+from tcmrl.evaluation import eval_dir_name
 from tcmrl.files import atomic_open, ensure_dir
 from tcmrl.methods import DEFAULT_METHOD, METHODS, get_method
 from tcmrl.paper import table2_returns, table6_simbelief, table9_dataset_returns
@@ -99,7 +100,7 @@ def _check_results(res: dict, path: str) -> None:
 
 def load_contexts(run: dict) -> dict:
     """``eval/contexts.npz`` of a run as plain arrays (object arrays are refused, never unpickled)."""
-    path = os.path.join(run["path"], "eval", "contexts.npz")
+    path = os.path.join(run["path"], run.get("eval_dir", "eval"), "contexts.npz")
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
@@ -127,7 +128,24 @@ def load_runs(paths: list[str]) -> list[dict]:
         runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "variant": cfg.variant,
                      "swept": {k: v for k, (v, _) in swept.items()},
                      "default_swept": all(d for _, d in swept.values())})
+        runs += _test_time_variant_runs(runs[-1])
     return runs
+
+
+def _test_time_variant_runs(run: dict) -> list[dict]:
+    """The run meta-tested as its method's test-time variants (``tcmrl evaluate --variant V``: ``eval-V/``),
+    each an entry of its own, configured as that variant (same weights, same training summary)."""
+    out = []
+    for v in get_method(run["config"].method).test_time_variants:
+        res_path = os.path.join(run["path"], eval_dir_name(v), "results.json")
+        if run["variant"] != "full" or not os.path.exists(res_path):
+            continue
+        cfg = test_time_variant(run["config"], v)
+        res = read_json_object(res_path, "results")
+        _check_results(res, res_path)
+        out.append({**run, "cfg": json.loads(cfg.to_json()), "config": cfg, "res": res, "variant": v,
+                    "eval_dir": eval_dir_name(v)})
+    return out
 
 
 def config_differences(runs: list[dict]) -> list[str]:
@@ -626,7 +644,8 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
     swept = lambda r: "".join(f", {k}={v}" for k, v in r["swept"].items())  # noqa: E731
     bb = lambda r: r["cfg"].get("backbone", "brac_sac")  # noqa: E731
-    md += ["", "Runs:", ""] + [f"- `{r['path']}` ({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
+    md += ["", "Runs:", ""] + [f"- `{os.path.join(r['path'], r['eval_dir']) if 'eval_dir' in r else r['path']}` "
+                                 f"({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
                                  f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)}, backbone {bb(r)})"
                                  for r in runs]
     path = os.path.join(out_dir, "report.md")

@@ -29,6 +29,10 @@ sweeps and the report, which never name a method):
 ``offline_contexts``      False where a context cannot come from an offline trajectory (ANOLE: its contexts
                           are a table of the training tasks), so ``evaluate --offline`` skips that protocol
                           and the report prints n/a
+``test_time_variants``    (optional) variants that change only the meta-test (IDAQ's ``native`` budget): their
+                          TrainConfig keys are meta-test fields only and their method fields are read only by
+                          ``test_strategy``, so ``tcmrl evaluate RUN --variant V`` meta-tests a ``full`` run as V
+                          (into ``eval-V/``) instead of training it again
 
 Hooks with defaults (override where the method needs them; BASELINES.md §1 numbers them E1-E10):
 
@@ -148,6 +152,7 @@ class ContextMethod(nn.Module):
     best_of_variants: tuple[str, ...] = ()
     encoder_trained_by_loss = True
     offline_contexts = True
+    test_time_variants: tuple[str, ...] = ()
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):
         """``cfg``: the run's ``TrainConfig``; the method's own fields are ``self.cfg`` (its Config)."""
@@ -166,6 +171,13 @@ class ContextMethod(nn.Module):
         for where, changes in [("defaults", cls.defaults), *((f"variant {v}", c) for v, c in cls.variants.items()),
                                *((f"family_defaults[{f}]", c) for f, c in cls.family_defaults.items())]:
             cls.check_keys(changes, where)
+        from tcmrl.config import META_TEST_FIELDS
+
+        for v in cls.test_time_variants:
+            trains = set(cls.variants.get(v, {"<not a variant>": None})) - cls.field_names() - set(META_TEST_FIELDS)
+            if v == "full" or trains:
+                raise TypeError(f"{cls.__name__}.test_time_variants: '{v}' is not a variant that changes only "
+                                f"the meta-test ({sorted(trains) or 'full'})")
 
     @classmethod
     def check_keys(cls, changes: dict, where: str) -> None:

@@ -105,6 +105,7 @@ class IDAQ(ContextMethod):
                        "point-robot": dict(n_cand=20), "point-robot-wind": dict(n_cand=20),
                        "walker-rand-params": dict(latent=40)}
     variants = {"full": {}, "native": dict(adapt_episodes=10, n_explore=10)}
+    test_time_variants = ("native",)  # n_explore, n_cand and the budget act at meta-test only
 
     def loss(self, batch: ContextBatch):
         l_dm = dm_loss(batch.c_task, torch.arange(batch.c_task.shape[0], device=batch.c_task.device), self.cfg)
