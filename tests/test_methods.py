@@ -523,6 +523,9 @@ def test_a_test_time_variant_meta_tests_a_full_run_as_training_it_would(data_fil
     assert [r["variant"] for r in runs] == ["full", "native"] and runs[1]["config"].adapt_episodes == 10
     md = open(report([full], str(tmp_path / "rep"), tsne=False)).read()
     assert "## Ablations of IDAQ" in md and "| point-robot | native | 1 |" in md and "eval-native` (idaq, native" in md
+    t2 = md.split("## Table 2")[1].split("\n## ")[0]  # BASELINES.md §6: "also report idaq_native", in Table 2
+    assert "| point-robot | idaq | 1 |" in t2 and "| point-robot | idaq (native, meta-test only) | 1 |" in t2
+    assert "meta-test only)\" holds" in t2
     ev = tmp_path / "evidence"
     subprocess.run(["bash", str(ROOT / "scripts" / "archive_runs.sh"), str(tmp_path), str(ev)], check=True,
                    capture_output=True)

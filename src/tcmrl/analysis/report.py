@@ -340,7 +340,7 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
     """Table 2: the main comparison (each method's full variant at its default swept fields) beside the paper."""
     main, out_dir, md = ctx.main, ctx.out_dir, []
     paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
-    rows = []
+    rows, tested_as = [], False
     md += ["## Table 2: meta-test returns", "",
            "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) "
            "| random policy (OOD) | offline-context OOD / ID |",
@@ -354,16 +354,14 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
             continue
         md.append(_table2_row(family, method, rs, p_ood, p_id, rows))
         cls = get_method(method)
-        if cls.best_of_variants:  # the paper's row of this method: the better of its variants (CORRO, App. I.2)
-            have = defaultdict(list)
-            for r in ctx.runs:
-                if r["cfg"]["family"] == family and r["cfg"]["method"] == method and r["default_swept"] \
-                        and r["variant"] in cls.best_of_variants:
-                    have[r["variant"]].append(r)
-            if len(have) > 1:
-                best = _best_variant(have)
-                label = f"{method} (best of {', '.join(cls.best_of_variants)}: {best})"
-                md.append(_table2_row(family, label, have[best], p_ood, p_id, rows))
+        have = _variant_runs(ctx.runs, family, method, cls.best_of_variants)
+        if len(have) > 1:  # the paper's row of this method: the better of its variants (CORRO, App. I.2)
+            best = _best_variant(have)
+            label = f"{method} (best of {', '.join(cls.best_of_variants)}: {best})"
+            md.append(_table2_row(family, label, have[best], p_ood, p_id, rows))
+        for v, rv in _variant_runs(ctx.runs, family, method, cls.test_time_variants).items():
+            tested_as = True  # the same runs meta-tested as the variant (BASELINES.md §6: "also report idaq_native")
+            md.append(_table2_row(family, f"{method} ({v}, meta-test only)", rv, p_ood, p_id, rows))
     md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
     md += _difference_notes(main)
     n_seeds = sorted({len(r["res"].get("eval_seeds", [0])) for rs in main.values() for r in rs})
@@ -371,9 +369,23 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
            "(`tcmrl evaluate --eval-seeds`)" + ("; the runs differ in this, so compare them with care."
                                                 if len(n_seeds) > 1 else ".")]
     md += [_backbone_note(main)]
+    if tested_as:
+        md += ["A row \"(V, meta-test only)\" holds the method's `full` runs meta-tested as its test-time variant V "
+               "(`tcmrl evaluate RUN --variant V`): the same weights, the variant's adaptation protocol (e.g. IDAQ's "
+               "`native`: its own 10 exploration episodes instead of Algorithm 2's budget), the same paper cell."]
     _write_csv(os.path.join(out_dir, "table2.csv"), ["family", "method", "seeds", "ood_mean", "ood_ci95", "id_mean",
                                                      "id_ci95", "random_ood", "paper_ood", "paper_id"], rows)
     return md
+
+
+def _variant_runs(runs: list[dict], family: str, method: str, variants) -> dict[str, list[dict]]:
+    """{variant: runs} of one (family, method) at the default swept fields, for the named variants present."""
+    have = defaultdict(list)
+    for r in runs:
+        if r["cfg"]["family"] == family and r["cfg"]["method"] == method and r["default_swept"] \
+                and r["variant"] in variants:
+            have[r["variant"]].append(r)
+    return dict(have)
 
 
 def _table2_row(family: str, label: str, rs: list[dict], p_ood, p_id, rows: list) -> str:
