@@ -535,7 +535,8 @@ def test_a_test_time_variant_meta_tests_a_full_run_as_training_it_would(data_fil
     assert "'full' run" in capsys.readouterr().err
     tc = str(tmp_path / "t")
     Trainer(_cfg(data_file, "tcmrl", steps=2), tc).fit(progress=False)
-    for v, msg in (("no-cycl", "changes training"), ("nope", "unknown variant 'nope'")):
+    refusals = (("no-cycl", "changes training"), ("nope", "unknown variant 'nope'"), ("full", "leave --variant out"))
+    for v, msg in refusals:
         assert main(["evaluate", tc, "--variant", v]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0]

@@ -300,6 +300,8 @@ def test_time_variant(cfg: TrainConfig, variant: str) -> TrainConfig:
 
     cls = get_method(cfg.method)
     _check_variant_name(cls, variant)
+    if variant == "full":
+        raise ConfigError("variant 'full' is the run's own meta-test: leave --variant out")
     if variant not in cls.test_time_variants:
         raise ConfigError(f"variant '{variant}' of method '{cfg.method}' changes training, not only the meta-test: "
                           f"train it (tcmrl train --variant {variant}); test-time variants: "
