@@ -14,9 +14,9 @@ import numpy as np
 import torch
 
 from tcmrl.agent import Agent, read_split, resolve_data
-from tcmrl.data import TaskData, load
+from tcmrl.data import load
 from tcmrl.envs import get_family
-from tcmrl.evaluation import meta_test, train_task_contexts
+from tcmrl.evaluation import meta_test, strategy_train_contexts
 from tcmrl.nets import matmul_precision
 
 
@@ -32,12 +32,9 @@ def main() -> None:
         agent = Agent.load(run)
         cfg = agent.cfg
         fam = get_family(cfg.family, **read_split(run, cfg))
-        tc = None
-        if agent.method.test_strategy().needs_train_contexts:
-            ds = load(resolve_data(run, cfg, None), family=cfg.family)
-            tc = train_task_contexts(agent, TaskData.from_dataset(ds, "train"))
         cells = []
         with matmul_precision(cfg.matmul_precision):
+            tc = strategy_train_contexts(agent, load(resolve_data(run, cfg, None), family=cfg.family))
             for e in args.episodes:
                 r = [meta_test(agent, fam, fam.test_tasks, e, cfg.explore_steps, seed=s, train_contexts=tc)
                      ["final_return"].mean() for s in range(args.seeds)]

@@ -158,6 +158,16 @@ def train_task_contexts(agent, data, n_per_task: int = 10, seed: int = 0) -> tor
     return agent.tensor(c).mean(1)
 
 
+def strategy_train_contexts(agent, ds, seed: int = 0) -> torch.Tensor | None:
+    """The training tasks' contexts from dataset ``ds`` where the method's test strategy needs them (IDAQ),
+    else None: the ``train_contexts`` argument of ``meta_test``."""
+    from tcmrl.data import TaskData
+
+    if not agent.method.test_strategy().needs_train_contexts:
+        return None
+    return train_task_contexts(agent, TaskData.from_dataset(ds, "train"), seed=seed)
+
+
 def eval_dir_name(test_variant: str | None = None) -> str:
     """Where a run's meta-test results live: ``eval/``, or ``eval-<variant>/`` for a test-time variant."""
     return "eval" if test_variant is None else f"eval-{test_variant}"
@@ -210,11 +220,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")
-    train_ctx = None
-    if agent.method.test_strategy().needs_train_contexts:
-        with matmul_precision(cfg.matmul_precision):
-            train_ctx = train_task_contexts(agent, TaskData.from_dataset(ds, "train"), seed=seed)
     with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
+        train_ctx = strategy_train_contexts(agent, ds, seed)
         for split in splits:
             ids = fam.test_tasks if split == "test" else fam.train_tasks
             tag = "ood" if split == "test" else "id"

@@ -100,13 +100,18 @@ def _check_results(res: dict, path: str) -> None:
 
 def load_contexts(run: dict) -> dict:
     """``eval/contexts.npz`` of a run as plain arrays (object arrays are refused, never unpickled)."""
-    path = os.path.join(run["path"], run.get("eval_dir", "eval"), "contexts.npz")
+    path = os.path.join(_eval_dir(run), "contexts.npz")
     try:
         with np.load(path, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     except (OSError, ValueError, KeyError) as e:
         raise ConfigError(f"{path}: cannot read the contexts file ({type(e).__name__}: "
                           f"{str(e).splitlines()[0] if str(e) else ''})") from None
+
+
+def _eval_dir(run: dict) -> str:
+    """The run's meta-test directory: eval/, or eval-V/ where its results are a test-time variant's."""
+    return os.path.join(run["path"], eval_dir_name(run["res"].get("test_time_variant")))
 
 
 def load_runs(paths: list[str]) -> list[dict]:
@@ -135,16 +140,17 @@ def load_runs(paths: list[str]) -> list[dict]:
 def _test_time_variant_runs(run: dict) -> list[dict]:
     """The run meta-tested as its method's test-time variants (``tcmrl evaluate --variant V``: ``eval-V/``),
     each an entry of its own, configured as that variant (same weights, same training summary)."""
+    if run["variant"] != "full":
+        return []
     out = []
     for v in get_method(run["config"].method).test_time_variants:
         res_path = os.path.join(run["path"], eval_dir_name(v), "results.json")
-        if run["variant"] != "full" or not os.path.exists(res_path):
+        if not os.path.exists(res_path):
             continue
         cfg = test_time_variant(run["config"], v)
         res = read_json_object(res_path, "results")
         _check_results(res, res_path)
-        out.append({**run, "cfg": json.loads(cfg.to_json()), "config": cfg, "res": res, "variant": v,
-                    "eval_dir": eval_dir_name(v)})
+        out.append({**run, "cfg": json.loads(cfg.to_json()), "config": cfg, "res": res, "variant": v})
     return out
 
 
@@ -656,7 +662,7 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
     prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
     swept = lambda r: "".join(f", {k}={v}" for k, v in r["swept"].items())  # noqa: E731
     bb = lambda r: r["cfg"].get("backbone", "brac_sac")  # noqa: E731
-    md += ["", "Runs:", ""] + [f"- `{os.path.join(r['path'], r['eval_dir']) if 'eval_dir' in r else r['path']}` "
+    md += ["", "Runs:", ""] + [f"- `{_eval_dir(r) if 'test_time_variant' in r['res'] else r['path']}` "
                                  f"({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
                                  f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)}, backbone {bb(r)})"
                                  for r in runs]
