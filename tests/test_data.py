@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from tcmrl.data import TaskData, collect, load, make_config, save
-from tcmrl.data.storage import Dataset
+from tcmrl.data.storage import Dataset, fingerprint
 from tcmrl.envs import get_family
 from tcmrl.errors import ConfigError, DataError
 
@@ -97,6 +97,7 @@ def test_resume_after_kill_gives_identical_data(tmp_path):
     for k in a.trajectories:
         np.testing.assert_array_equal(a.trajectories[k], b.trajectories[k], err_msg=k)
     assert not parts.exists()
+    _same_content(str(ref_dir / "point-robot-quick.h5"), str(kill_dir / "point-robot-quick.h5"))
 
 
 # -- validation ---------------------------------------------------------------------------------
@@ -294,6 +295,7 @@ def _same_content(a_path, b_path):
                 np.testing.assert_array_equal(a[k][()], b[k][()], err_msg=k)
                 assert a[k].attrs["sha256"] == b[k].attrs["sha256"], k
         assert a.attrs["config"] == b.attrs["config"]
+    assert fingerprint(a_path) == fingerprint(b_path)  # what resuming a run on a remade dataset checks
 
 
 def _names(f):

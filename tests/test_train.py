@@ -391,3 +391,63 @@ def test_weights_and_biases_without_the_package_is_one_clear_error(data_file, tm
     with pytest.raises(ConfigError, match=r"pip install 'tcmrl\[wandb\]'"):
         Trainer(_cfg(data_file, steps=10, log_every=10, checkpoint_every=10, wandb_project="p"),
                 str(tmp_path / "r")).fit(progress=False)
+
+
+def test_resume_refuses_a_dataset_with_other_content(data_file, tmp_path):
+    """A run resumes on a remade dataset only when collection reproduced it (test_data's ``_same_content``: a
+    remade file has the same fingerprint, its wall time being provenance, not content); a file at the run's data
+    path whose content differs is refused before anything is written."""
+    import shutil
+
+    import h5py
+
+    path, run = str(tmp_path / "data.h5"), str(tmp_path / "run")
+    cfg = _cfg(path, steps=4, checkpoint_every=2, log_every=2, eval_every=0)
+    shutil.copy(data_file, path)
+    Trainer(cfg, run).fit(stop_at=2, progress=False)
+    with h5py.File(path, "a") as f:
+        f.attrs["behaviour_note"] = "edited"
+    before = open(os.path.join(run, "run.json")).read()
+    with pytest.raises(ConfigError, match="data.h5: not the dataset run .* started on"):
+        Trainer(cfg, run, resume=True)
+    assert open(os.path.join(run, "run.json")).read() == before
+    shutil.copy(data_file, path)  # the same content again (as a bit-identical remake)
+    with open(os.path.join(run, "metrics.jsonl"), "a") as fh:  # a line torn by a kill, or a copy taken mid-write
+        fh.write('{"step": 4, "loss_q": 1.')
+    resumed = Trainer(cfg, run, resume=True)
+    assert resumed.step == 2
+    resumed.fit(progress=False)
+    steps = [json.loads(x)["step"] for x in open(os.path.join(run, "metrics.jsonl"))]
+    assert steps == sorted(set(steps)) and steps[-1] == 4
+
+
+def test_keep_inflight_carries_a_run_across_a_machine_restart(data_file, tmp_path):
+    """scripts/keep_inflight.sh copies what a resume needs of a run still training; restored on a "fresh machine"
+    (a new runs/ tree) the run continues bit for bit, and once it is meta-tested at its steps the copy goes."""
+    import shutil
+    import subprocess
+
+    from tcmrl.train import train_and_evaluate
+
+    cfg = _cfg(data_file, steps=6, checkpoint_every=2, log_every=2, eval_every=0)
+    full = Trainer(cfg, str(tmp_path / "full"))
+    full.fit(progress=False)
+    runs, ev = tmp_path / "runs" / "v2", tmp_path / "ev"
+    run = runs / "point-robot" / "tcmrl-full" / "seed0"
+    Trainer(cfg, str(run)).fit(stop_at=4, progress=False)
+    script = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "keep_inflight.sh")
+    keep = lambda: subprocess.run(["bash", script, str(runs), str(ev)], check=True, capture_output=True,  # noqa: E731
+                                  text=True).stdout
+    assert "1 run(s) in training" in keep()
+    kept = ev / "inflight" / "v2" / "point-robot" / "tcmrl-full" / "seed0"
+    assert sorted(os.listdir(kept)) == ["checkpoint.pt", "config.json", "metrics.csv", "metrics.jsonl", "run.json",
+                                        "split.json"]
+    fresh = tmp_path / "fresh" / "v2"
+    shutil.copytree(ev / "inflight" / "v2", fresh)
+    resumed = Trainer(cfg, str(fresh / "point-robot" / "tcmrl-full" / "seed0"), resume=True)
+    assert resumed.step == 4
+    resumed.fit(progress=False)
+    for (k, v), (_, w) in zip(full.ac.state_dict().items(), resumed.ac.state_dict().items()):
+        assert torch.equal(v, w), k
+    train_and_evaluate(cfg, str(run), offline=False)
+    assert "0 run(s) in training" in keep() and not kept.exists()

@@ -132,28 +132,45 @@ def write_run_info(run_dir: str, data_path: str, resumed: bool, summary: dict | 
     write_json(path, info)
 
 
-def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) -> str:
-    """The run's dataset file: ``override`` if given, else the first of the configured path, its absolute
-    path and its path relative to the run that exists and has the recorded content (``run.json``)."""
-    from tcmrl.data.storage import fingerprint
-
-    info = {}
+def recorded_data(run_dir: str) -> dict:
+    """``run.json``'s record of the run's dataset (path, fingerprint, summary); {} for a run without one."""
     try:
         with open(os.path.join(run_dir, RUN_INFO)) as fh:
             info = json.load(fh).get("data", {})
     except (OSError, ValueError, AttributeError):
-        pass
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def check_same_data(run_dir: str, data_path: str | None) -> None:
+    """Refuse to resume a run on a dataset whose content differs from the one it started on: one run trained
+    on two datasets is no experiment. A dataset remade on a fresh machine with the same command and seed
+    passes when collection reproduces it bit for bit (its fingerprint is over the arrays' checksums)."""
+    from tcmrl.data.storage import has_fingerprint
+
+    want = recorded_data(run_dir).get("fingerprint")
+    if want and data_path and not has_fingerprint(data_path, want):
+        raise ConfigError(f"{data_path}: not the dataset run {run_dir} started on (fingerprint differs from "
+                          f"{os.path.join(run_dir, RUN_INFO)}); resume on that file or start a new run")
+
+
+def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) -> str:
+    """The run's dataset file: ``override`` if given, else the first of the configured path, its absolute
+    path and its path relative to the run that exists and has the recorded content (``run.json``)."""
+    from tcmrl.data.storage import has_fingerprint
+
+    info = recorded_data(run_dir)
     want = info.get("fingerprint")
     if override:
         if not os.path.isfile(override):
             raise ConfigError(f"--data {override}: no such dataset file")
-        if want and fingerprint(override) != want:
+        if want and not has_fingerprint(override, want):
             raise ConfigError(f"--data {override}: not the dataset run {run_dir} was trained on (content differs)")
         return override
     candidates = [cfg.data, info.get("absolute"),
                   os.path.join(run_dir, info["relative_to_run"]) if info.get("relative_to_run") else None]
     for c in dict.fromkeys(c for c in candidates if c):
-        if os.path.isfile(c) and (not want or fingerprint(c) == want):
+        if os.path.isfile(c) and (not want or has_fingerprint(c, want)):
             return c
     raise ConfigError(f"{run_dir}: cannot find its dataset (tried {', '.join(c for c in candidates if c)}); "
                       "pass --data PATH")

@@ -22,7 +22,10 @@ class JsonlLogger:
         self.path = path
         if purge_after is not None and os.path.exists(path):
             with open(path) as fh:
-                keep = [line for line in fh if line.strip() and json.loads(line).get("step", 0) <= purge_after]
+                lines = [line for line in fh if line.strip()]
+            if lines and not lines[-1].endswith("\n"):  # a write torn by a kill (or a copy taken mid-write)
+                lines.pop()
+            keep = [line for line in lines if json.loads(line).get("step", 0) <= purge_after]
             with atomic_open(path) as fh:
                 fh.writelines(keep)
         self.fh = open(path, "a")

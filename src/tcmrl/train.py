@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from tcmrl import evaluation
-from tcmrl.agent import CHECKPOINT, SPLIT, Agent, read_checkpoint, write_run_info
+from tcmrl.agent import CHECKPOINT, SPLIT, Agent, check_same_data, read_checkpoint, write_run_info
 from tcmrl.config import RUNTIME_FIELDS, TrainConfig, check_new, load_config
 from tcmrl.context import infer
 from tcmrl.data import TaskData, load
@@ -208,6 +208,7 @@ class Trainer:
                                   if getattr(cfg, k) != getattr(saved, k) and k not in RUNTIME_FIELDS)
                     if diff:
                         raise ConfigError(f"{cfg_path}: --resume with a different config (fields {diff})")
+                check_same_data(run_dir, ds.path)
                 self.load_checkpoint()
             elif os.path.exists(os.path.join(run_dir, CHECKPOINT)):
                 raise ConfigError(f"{run_dir}: holds a run already; use --resume or another --out")

@@ -184,14 +184,21 @@ def _read(f: h5py.File, key: str, path: str, verify: bool) -> np.ndarray:
     return arr
 
 
-def fingerprint(path: str) -> str:
-    """sha256 over the file's per-array checksums and its root attributes: identifies a dataset's content in
-    milliseconds, without reading its arrays (the arrays' own checksums are checked when they are loaded)."""
+# Root attributes that say how and when a file was made, not what it holds. Until session 12 ``meta`` (torch
+# version, collection wall time) was fingerprinted too, so a dataset remade bit for bit got another fingerprint.
+_PROVENANCE_ATTRS = ("created", "package_version", "meta")
+
+
+def fingerprint(path: str, legacy: bool = False) -> str:
+    """sha256 over the file's per-array checksums and its root attributes but the provenance ones: identifies a
+    dataset's content in milliseconds, without reading its arrays (the arrays' own checksums are checked when
+    they are loaded). ``legacy``: the fingerprint as recorded before session 12 (``meta`` included)."""
+    skip = _PROVENANCE_ATTRS[:2] if legacy else _PROVENANCE_ATTRS
     h = hashlib.sha256()
     try:
         with h5py.File(path, "r") as f:
             for k in sorted(f.attrs):
-                if k not in ("created", "package_version"):
+                if k not in skip:
                     h.update(f"{k}={f.attrs[k]}".encode())
 
             def visit(name, obj):
@@ -201,6 +208,11 @@ def fingerprint(path: str) -> str:
     except (OSError, ValueError, TypeError) as e:
         raise DataError(f"{path}: cannot read the dataset ({type(e).__name__}: {e})") from None
     return h.hexdigest()
+
+
+def has_fingerprint(path: str, want: str) -> bool:
+    """Whether the dataset at ``path`` is the one recorded as ``want`` (today's fingerprint or a legacy one)."""
+    return want in (fingerprint(path), fingerprint(path, legacy=True))
 
 
 def read_split(path: str) -> dict:

@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Keep the runs still training across a machine restart: copy what a resume needs (checkpoint.pt, config.json,
+# split.json, run.json, metrics.jsonl/.csv) of every run under RUNS_DIR that has a checkpoint but no final
+# meta-test into evidence/inflight/ (committed), and drop the copy of a run that has finished (its results are
+# in evidence/ by scripts/archive_runs.sh). runs/ and datasets/ are git-ignored and a restart removes them: in
+# session 12 one took the Hopper and Walker runs of session 11 (4.4k and 0.8k steps) with it.
+# On a fresh machine: remake the datasets (same command, same seed: the same content, which a resume checks by
+# fingerprint), then `cp -rn evidence/inflight/v2 runs/` and start the lanes: the runs go on from these
+# checkpoints, bit for bit. TensorBoard files are not kept (metrics.jsonl/.csv hold the same scalars).
+# Usage: bash scripts/keep_inflight.sh [RUNS_DIR=runs/v2] [EVIDENCE_DIR=evidence]   (idempotent)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+src=${1:-runs/v2}
+src=${src%/}
+dst="${2:-evidence}/inflight/$(basename "$src")"
+[ -d "$src" ] || { echo "keep_inflight: no run directory $src" >&2; exit 2; }
+kept=0 dropped=0
+while IFS= read -r ck; do
+  run=$(dirname "$ck")
+  out="$dst/${run#"$src"/}"
+  if python3 -c 'import json, sys; r, c = (json.load(open(f)) for f in sys.argv[1:]); sys.exit(r["step"] < c["steps"])' \
+      "$run/eval/results.json" "$run/config.json" 2>/dev/null; then  # finished: meta-tested at its full steps
+    [ -d "$out" ] && rm -r "$out" && dropped=$((dropped + 1))
+    continue
+  fi
+  mkdir -p "$out"
+  # the checkpoint first: metrics written after it are dropped on resume (and a torn last line too)
+  for f in checkpoint.pt config.json split.json run.json metrics.jsonl metrics.csv; do
+    [ -f "$run/$f" ] && cp -p "$run/$f" "$out/$f.tmp.$$" && mv "$out/$f.tmp.$$" "$out/$f"
+  done
+  kept=$((kept + 1))
+done < <(find "$src" -name checkpoint.pt | sort)
+# a copy whose run has gone from RUNS_DIR (or finished on another machine) is left alone: it is the only one
+echo "keep_inflight: $kept run(s) in training copied to $dst, $dropped finished one(s) dropped"
