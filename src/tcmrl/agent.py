@@ -108,11 +108,13 @@ def read_checkpoint(run_dir: str, device=None) -> dict:
     return load_weights(path, map_location=device)
 
 
-def write_run_info(run_dir: str, data_path: str, resumed: bool, summary: dict | None = None) -> None:
+def write_run_info(run_dir: str, data_path: str, resumed: bool, summary: dict | None = None,
+                   start: dict | None = None) -> None:
     """``run.json``: the dataset as an absolute path, a path relative to the run and a content fingerprint
     (so a moved run still finds its data, and a different file is refused), the dataset's ``summary``
     (family, profile, average return: the report's Table 9 for a run whose dataset is not on this machine),
-    and the provenance of every start of the run (versions, git commit, command line)."""
+    and the provenance of every start of the run (versions, git commit, command line, and ``start``: the
+    matmul precision it really runs at)."""
     from tcmrl.data.storage import fingerprint
     from tcmrl.files import write_json
     from tcmrl.provenance import provenance
@@ -128,7 +130,7 @@ def write_run_info(run_dir: str, data_path: str, resumed: bool, summary: dict | 
     absolute = os.path.abspath(data_path)
     info["data"] = {"path": data_path, "absolute": absolute, "relative_to_run": os.path.relpath(absolute, run_dir),
                     "fingerprint": fingerprint(absolute), **({"summary": summary} if summary else {})}
-    info.setdefault("starts", []).append(provenance())
+    info.setdefault("starts", []).append({**provenance(), **(start or {})})
     write_json(path, info)
 
 

@@ -7,6 +7,7 @@ task, or the twin critics) run as a single batched matrix multiply (``torch.badd
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 
 import torch
@@ -20,8 +21,18 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 # GPUs, ~4x the sgemm rate here. On a CUDA device "bf16" selects TF32 matmuls (10 mantissa bits, bf16 has 7).
 
 
+@functools.cache
 def bf16_matmul_supported() -> bool:
-    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    """Whether ``matmul_precision("bf16")`` really rounds CPU matmul inputs to bfloat16: probed, because oneDNN
+    reports bf16 support on any AVX-512 CPU (``_is_mkldnn_bf16_supported``), yet without AVX512-BF16 or AMX
+    (session 12's Skylake Xeon) the setting is silently ignored and the matmuls stay exact float32."""
+    if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+        return False
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(64, 256, generator=g), torch.randn(256, 64, generator=g)
+    exact = a @ b
+    with matmul_precision("bf16"):
+        return not torch.equal(a @ b, exact)
 
 
 @contextlib.contextmanager

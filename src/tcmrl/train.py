@@ -156,9 +156,15 @@ class Trainer:
             torch.set_num_threads(cfg.torch_threads)
         pin_mmap_threshold(cfg.malloc_mmap_threshold_mib)
         self.device = agent.device if agent is not None else resolve_device(cfg.device)
+        # what the matmuls really run at: a bf16 run (its config fixed for life) may resume on a CPU without bf16
+        # units, where oneDNN ignores the setting; it goes on in exact float32, says so, and run.json records it
+        self.matmul_precision_effective = cfg.matmul_precision
         if cfg.matmul_precision == "bf16" and self.device.type == "cpu" and not bf16_matmul_supported():
-            raise ConfigError("config field 'matmul_precision' = 'bf16' needs a CPU with bf16 matmul units "
-                              "(AMX or AVX512-BF16); this one has none")
+            import warnings
+
+            self.matmul_precision_effective = "ieee"
+            warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units (AMX or "
+                          "AVX512-BF16), so its matmuls run in exact float32", stacklevel=2)
         self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)
         ds = self.dataset
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
@@ -220,7 +226,8 @@ class Trainer:
             write_json(os.path.join(run_dir, SPLIT), split)
             if ds.path:
                 write_run_info(run_dir, ds.path, resumed=resume, summary={
-                    "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean())})
+                    "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean())},
+                    start={"matmul_precision": self.matmul_precision_effective})
         except BaseException:
             self.release()
             raise
@@ -250,7 +257,7 @@ class Trainer:
     def train_step(self, sync: bool = True) -> dict:
         """One gradient step; its logs as floats, or (``sync=False``, as ``fit`` and the benchmark call it) as
         0-dim tensors still on the device, so that the step never waits for the device."""
-        with matmul_precision(self.cfg.matmul_precision):
+        with matmul_precision(self.matmul_precision_effective):
             logs = self._train_step()
         return host_values(logs) if sync else logs
 
@@ -348,7 +355,7 @@ class Trainer:
         view = TrainView(self.data, self.encoder, self.rng, self.gen, plog.log, checkpoint, self.cfg.log_every,
                          progress)
         try:
-            with matmul_precision(self.cfg.matmul_precision):
+            with matmul_precision(self.matmul_precision_effective):
                 self.method.pretrain(view)
         finally:
             plog.close()
@@ -357,7 +364,7 @@ class Trainer:
     # -- the loop ---------------------------------------------------------------------------------
     def evaluate(self, split: str = "test", seed: int = 0) -> dict:
         ids = self.family.test_tasks if split == "test" else self.family.train_tasks
-        with matmul_precision(self.cfg.matmul_precision):
+        with matmul_precision(self.matmul_precision_effective):
             train_ctx = None
             if self.method.test_strategy().needs_train_contexts:
                 train_ctx = evaluation.train_task_contexts(self.agent, self.data, seed=seed)
@@ -408,7 +415,8 @@ class Trainer:
         summary = {"step": self.step, "train_time_s": self.train_time,
                    "steps_per_s": self.step / max(self.train_time, 1e-9),
                    "peak_rss_gib_this_process": peak_rss_gib(),
-                   "torch_threads": torch.get_num_threads(), "device": str(self.device)}
+                   "torch_threads": torch.get_num_threads(), "device": str(self.device),
+                   "matmul_precision_effective": self.matmul_precision_effective}
         if self.method.pretrain_steps():
             summary.update(pretrain_steps=self.method.pretrain_steps(), pretrain_time_s=self.pretrain_time)
         if self.device.type == "cuda":
