@@ -12,6 +12,7 @@ src=${1:-runs/v2}
 src=${src%/}
 dst=${2:-evidence}
 [ -d "$src" ] || { echo "archive_runs: no run directory $src" >&2; exit 2; }
+mkdir -p "$dst" 2>/dev/null && [ -w "$dst" ] || { echo "archive_runs: cannot write to $dst" >&2; exit 2; }
 n=0
 while IFS= read -r res; do
   run=$(dirname "$(dirname "$res")")

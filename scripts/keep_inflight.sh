@@ -14,6 +14,7 @@ src=${1:-runs/v2}
 src=${src%/}
 dst="${2:-evidence}/inflight/$(basename "$src")"
 [ -d "$src" ] || { echo "keep_inflight: no run directory $src" >&2; exit 2; }
+mkdir -p "$dst" 2>/dev/null && [ -w "$dst" ] || { echo "keep_inflight: cannot write to $dst" >&2; exit 2; }
 kept=0 dropped=0
 while IFS= read -r ck; do
   run=$(dirname "$ck")

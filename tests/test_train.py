@@ -2,6 +2,7 @@
 
 import json
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -469,3 +470,18 @@ def test_bf16_on_a_cpu_without_bf16_units_runs_exact_float32_and_says_so(data_fi
     assert json.load(open(tmp_path / "bf16" / "run.json"))["starts"][-1]["matmul_precision"] == "ieee"
     assert json.load(open(tmp_path / "bf16" / "train_summary.json"))["matmul_precision_effective"] == "ieee"
     assert json.load(open(tmp_path / "bf16" / "config.json"))["matmul_precision"] == "bf16"  # the run's setting
+
+
+@pytest.mark.parametrize("script", ["keep_inflight.sh", "archive_runs.sh"])
+def test_evidence_scripts_refuse_an_unwritable_destination(script, tmp_path):
+    """An EVIDENCE_DIR that cannot be written (here: below a plain file, which stops root too) is one line naming
+    it and exit 2, before anything is copied."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    (tmp_path / "runs").mkdir()
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    out = subprocess.run(["bash", os.path.join(root, "scripts", script), str(tmp_path / "runs"), str(blocker / "ev")],
+                         capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "cannot write to" in out.stderr and str(blocker) in out.stderr
+    assert blocker.read_text() == "x"
