@@ -128,6 +128,53 @@ def test_fresh_policy_sample_for_each_dual_step(monkeypatch):
     assert not calls  # the shared-sample form (sessions 1-3) draws none
 
 
+def test_one_policy_forward_per_step_same_numbers_as_a_forward_per_sample():
+    """The dual critic's fresh samples and the actor's share one forward of the policy network (it does not
+    change during D's steps): D's parameters and the SAC losses equal, bit for bit, those of the form that ran
+    the policy once per sample (sessions 4-13), which is written out here as the reference."""
+    import copy
+
+    from tcmrl.optim import Adam
+    from tcmrl.rl import BRACSAC
+    from tcmrl.rl.brac_sac import rl_inputs
+
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", dual_iters=3)
+    assert cfg.dual_fresh_samples and cfg.brac and cfg.divergence == "kl"
+    torch.manual_seed(0)
+    B, n, obs, act, z = 3, 8, 5, 2, 4
+    rl = {"obs": torch.randn(B, n, obs), "next_obs": torch.randn(B, n, obs), "act": torch.rand(B, n, act) * 2 - 1,
+          "rew": torch.randn(B, n), "term": (torch.rand(B, n) < 0.1).float()}
+    c_task = torch.tanh(torch.randn(B, z))
+    ac = ActorCritic(obs, act, z, 16, 2, cfg.alpha_init)
+    ref = copy.deepcopy(ac)
+
+    forwards = []
+    ac.policy.register_forward_hook(lambda *_: forwards.append(1))
+    g = torch.Generator().manual_seed(3)
+    loss, logs = BRACSAC(ac, cfg).losses(rl, c_task, g)
+    assert len(forwards) == 1  # was 1 + dual_iters
+
+    g_ref = torch.Generator().manual_seed(3)
+    opt_ref = Adam(ref.dual.parameters(), cfg.dual_lr)
+    sc, sc2, _, a, r, term = rl_inputs(rl, c_task)
+    for _ in range(cfg.dual_iters):
+        with torch.no_grad():
+            a_k = ref.pi(sc, generator=g_ref)[0]
+        loss_d, div = ref.dual_loss(sc, a, a_k, cfg, g_ref)
+        opt_ref.zero_grad()
+        loss_d.backward()
+        opt_ref.step()
+    loss_ref, logs_ref = ref.losses(sc, a, r, sc2, term, cfg, True, g_ref)
+    assert loss.item() == loss_ref.item() and logs["divergence"].item() == div.item()
+    assert {k: v.item() for k, v in logs_ref.items()} == {k: logs[k].item() for k in logs_ref}
+    for p, q in zip(ac.dual.parameters(), ref.dual.parameters()):
+        assert torch.equal(p, q)
+    loss.backward()
+    loss_ref.backward()
+    for p, q in zip(ac.policy.parameters(), ref.policy.parameters()):
+        assert torch.equal(p.grad, q.grad)
+
+
 def test_encoder_output_bounded_and_sizes_configurable():
     cfg = make_train_config("point-robot", "tcmrl", enc_hidden=200, enc_layers=3)
     enc = ContextEncoder.from_config(cfg, 2, 2)

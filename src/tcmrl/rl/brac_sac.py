@@ -17,7 +17,8 @@ Divergence (``divergence``):
              CSRO computes it: a lower bound of KL(pi || beta), tight at softplus D = pi / beta)
              L_D = -D̂ + dual_penalty * E[max(|D(s, a_mix)| - 1, 0)^2],  a_mix = u a + (1 - u) ã, u ~ U(0, 1)
     "kl-exp" D̂ = E_pi[D(s, ã)] - E_beta[exp(D(s, a) - 1)],  L_D = -D̂  (the Fenchel dual; sessions 1-3)
-    D takes ``dual_iters`` Adam steps per gradient step, each on a fresh ã (``dual_fresh_samples``).
+    D takes ``dual_iters`` Adam steps per gradient step, each on a fresh ã (``dual_fresh_samples``); the samples
+    of D and of the actor loss share one policy forward (pi is the same network throughout D's steps).
 Alpha (``alpha_optim``):
     "sgd"   alpha_raw <- alpha_raw + alpha_lr * (D̂ - target_divergence), alpha_lr = 1 (CSRO): a plain
             gradient step on alpha_raw * (target - D̂); clipped to [0, alpha_max] only where it is used.
@@ -54,8 +55,15 @@ class ActorCritic(nn.Module):
         """Parameters trained by the main optimiser (policy, Q, V)."""
         return [*self.policy.parameters(), *self.qf.parameters(), *self.vf.parameters()]
 
-    def pi(self, sc: torch.Tensor, deterministic: bool = False, generator=None):
+    def pi_dist(self, sc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The policy's pre-tanh Gaussian (mean, log_std) at ``[s, c]``: its one network forward."""
         mean, log_std = self.policy(sc).chunk(2, dim=-1)
+        return mean, log_std
+
+    def pi(self, sc: torch.Tensor, deterministic: bool = False, generator=None, dist=None):
+        """A sample of pi(. | s, c), its log-probability, mean and log_std; ``dist``: ``pi_dist(sc)`` if already
+        computed (samples of one unchanged policy need one forward)."""
+        mean, log_std = self.pi_dist(sc) if dist is None else dist
         a, logp = tanh_gaussian(mean, log_std, deterministic, generator)
         return a, logp, mean, log_std
 
@@ -140,14 +148,15 @@ class ActorCritic(nn.Module):
                 loss = loss + cfg.dual_gp * (torch.relu(grad.norm(dim=-1) - 1.0) ** 2).mean()
         return loss, est.detach()
 
-    def update_dual(self, sc, a_beta, cfg, opt, generator=None, a_pi=None) -> torch.Tensor:
-        """``dual_iters`` steps of D; each draws a fresh policy sample unless ``a_pi`` is given. Returns D̂."""
+    def update_dual(self, sc, a_beta, cfg, opt, generator=None, a_pi=None, dist=None) -> torch.Tensor:
+        """``dual_iters`` steps of D; each draws a fresh policy sample unless ``a_pi`` is given, from ``dist``
+        (``pi_dist(sc)``, detached) when given: D's steps leave the policy unchanged. Returns D̂."""
         div = None
         for _ in range(cfg.dual_iters):
             a_k = a_pi
             if a_k is None:
                 with torch.no_grad():
-                    a_k = self.pi(sc, generator=generator)[0]
+                    a_k = self.pi(sc, generator=generator, dist=dist)[0]
             loss_d, div = self.dual_loss(sc, a_beta, a_k, cfg, generator)
             opt.zero_grad(set_to_none=True)
             loss_d.backward()
@@ -225,11 +234,13 @@ class BRACSAC:
         logs, pi_out = {}, None
         self._div = None
         if cfg.brac or cfg.train_dual_without_brac:
-            a_shared = None
-            if not cfg.dual_fresh_samples:  # one policy sample serves D and the actor loss (sessions 1-3)
-                pi_out = ac.pi(sc, generator=generator)
-                a_shared = pi_out[0].detach()
-            self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=a_shared)
+            dist = ac.pi_dist(sc)  # one policy forward serves every sample of this step: D's steps leave pi as it is
+            if cfg.dual_fresh_samples:
+                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, dist=tuple(x.detach() for x in dist))
+                pi_out = ac.pi(sc, generator=generator, dist=dist)  # drawn after D's samples, as the actor's own
+            else:  # one policy sample serves D and the actor loss (sessions 1-3)
+                pi_out = ac.pi(sc, generator=generator, dist=dist)
+                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=pi_out[0].detach())
             logs["divergence"] = self._div
         loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out, sc_q)
         logs.update(rl_logs)
