@@ -476,3 +476,32 @@ def test_archived_runs_report_without_checkpoints_or_dataset(tiny_sweep, tmp_pat
     assert table2 and table2[0] in text
     t9 = [ln for ln in original.splitlines() if ln.startswith("| point-robot | ") and "(quick)" in ln]
     assert t9 and t9[0] in text
+
+
+def test_table1_beside_the_paper_orders_every_measured_method():
+    from tcmrl.analysis.report import table1_against_paper
+    from tcmrl.paper import TABLE1_HIGHER_BETTER, TABLE1_KEYS, table1_context_metrics
+
+    paper = {r["method"]: r for r in table1_context_metrics()}
+    assert list(paper) == ["TCMRL", "ER-TRL", "UNICORN", "GENTLE"] and paper["TCMRL"]["inter_cosine"] == 0.1323
+    for k in TABLE1_KEYS:  # the paper ranks TCMRL first on every metric (the arrows of its table)
+        best = (max if TABLE1_HIGHER_BETTER[k] else min)(paper, key=lambda m: paper[m][k])
+        assert best == "TCMRL", k
+
+    def m(*v):
+        return dict(zip(TABLE1_KEYS, v))
+
+    assert table1_against_paper({}) == []
+    one = "\n".join(table1_against_paper({"TCMRL": m(0.98, 0.5, 1.1, 0.9, 1.4, 3.6)}))
+    assert "| TCMRL (paper) | 0.9971 | 0.2592 |" in one and "here only TCMRL" in one and "order here" not in one
+    # TCMRL better than GENTLE on intra_euclidean and inter_l1 only; FOCAL (not in the paper) worst on intra_cosine
+    ours = {"TCMRL": m(0.98, 0.5, 1.1, 0.9, 1.4, 3.6), "GENTLE": m(0.99, 0.6, 1.0, 0.5, 2.0, 3.0),
+            "FOCAL": m(0.90, 0.7, 2.0, 0.95, 1.0, 1.0)}
+    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ")[1:]
+            for line in table1_against_paper(ours) if line.startswith("| intra_") or line.startswith("| inter_")}
+    assert rows["intra_cosine"] == ["GENTLE > TCMRL > FOCAL", "TCMRL > GENTLE", "no"]
+    assert rows["intra_euclidean"] == ["TCMRL > GENTLE > FOCAL", "TCMRL > GENTLE", "yes"]
+    assert rows["inter_cosine"] == ["GENTLE > TCMRL > FOCAL", "TCMRL > GENTLE", "no"]
+    assert rows["inter_l1"] == ["TCMRL > GENTLE > FOCAL", "TCMRL > GENTLE", "yes"]
+    only_focal = "\n".join(table1_against_paper({"TCMRL": ours["TCMRL"], "FOCAL": ours["FOCAL"]}))
+    assert "| inter_euclidean | TCMRL > FOCAL | (not in the paper) | yes |" in only_focal

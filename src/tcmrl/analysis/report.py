@@ -29,7 +29,15 @@ from tcmrl.errors import ConfigError
 from tcmrl.evaluation import eval_dir_name
 from tcmrl.files import atomic_open, ensure_dir
 from tcmrl.methods import DEFAULT_METHOD, METHODS, get_method
-from tcmrl.paper import table2_returns, table6_simbelief, table9_dataset_returns
+from tcmrl.paper import (
+    TABLE1_FAMILY,
+    TABLE1_HIGHER_BETTER,
+    TABLE1_KEYS,
+    table1_context_metrics,
+    table2_returns,
+    table6_simbelief,
+    table9_dataset_returns,
+)
 
 
 def paper_name(method: str) -> str:
@@ -468,6 +476,33 @@ def table1_contexts_section(ctx: ReportContext) -> list[str]:
         rows.append([family, method] + [avg[k] for k in keys])
     _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", "intra_cosine", "intra_euclidean",
                                                      "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"], rows)
+    ours = {paper_name(r[1]): dict(zip(TABLE1_KEYS, r[2:])) for r in rows if r[0] == TABLE1_FAMILY}
+    return md + table1_against_paper(ours)
+
+
+def table1_against_paper(ours: dict[str, dict[str, float]]) -> list[str]:
+    """The paper's Table 1 rows beside ours on its family, and per metric the order (best first) of every method
+    measured here against the paper's order of those it has; the paper ranks TCMRL first on all six, so the
+    last column says whether TCMRL is first here. ``ours``: the paper's method label -> the six metrics."""
+    if not ours:
+        return []
+    paper = {r["method"]: r for r in table1_context_metrics()}
+    md = ["", f"The paper's Table 1 ({TABLE1_FAMILY}; contexts of its own runs, so only the orderings compare):", "",
+          "| method | " + " | ".join(TABLE1_KEYS) + " |", "|---|" + "---|" * len(TABLE1_KEYS)]
+    md += [f"| {m} (paper) | " + " | ".join(f"{r[k]:.4f}" for k in TABLE1_KEYS) + " |" for m, r in paper.items()]
+    if len(ours) < 2:
+        return md + ["", f"Orderings need two methods measured on {TABLE1_FAMILY}; here only {', '.join(ours)}."]
+    md += ["", "| metric | order here (best first) | the paper's order of these | TCMRL first here |",
+           "|---|---|---|---|"]
+    for k in TABLE1_KEYS:
+        def rank(table, names):
+            return sorted(names, key=lambda m: table[m][k], reverse=TABLE1_HIGHER_BETTER[k])
+
+        here = rank(ours, ours)
+        there = rank(paper, [m for m in ours if m in paper])
+        first = "n/a" if "TCMRL" not in ours else ("yes" if here[0] == "TCMRL" else "no")
+        md.append(f"| {k} | {' > '.join(here)} | {' > '.join(there) if len(there) > 1 else '(not in the paper)'} |"
+                  f" {first} |")
     return md
 
 

@@ -45,5 +45,13 @@ def table4_subtrajectory_length() -> dict[tuple[str, str, int], tuple[float, flo
     return _cells("table4-subtrajectory-length.csv", "K", int)
 
 
+TABLE1_FAMILY = "cheetah-vel"  # the one family of Table 1 (Half-Cheetah-Vel)
+TABLE1_KEYS = ("intra_cosine", "intra_euclidean", "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1")
+TABLE1_HIGHER_BETTER = {"intra_cosine": True, "intra_euclidean": False, "intra_l1": False, "inter_cosine": False,
+                        "inter_euclidean": True, "inter_l1": True}  # the table's arrows
+
+
 def table1_context_metrics() -> list[dict]:
-    return _rows("table1-context-metrics.csv")
+    """Rows of Table 1 (Half-Cheetah-Vel): method (the paper's label) and the six metrics as floats."""
+    return [{"method": r["method"], **{k: float(r[k]) for k in TABLE1_KEYS}}
+            for r in _rows("table1-context-metrics.csv")]
