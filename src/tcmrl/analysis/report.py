@@ -471,11 +471,9 @@ def table1_contexts_section(ctx: ReportContext) -> list[str]:
             c, ids = z["offline_contexts"], z["offline_task_ids"]
             ms.append(context_metrics(c.reshape(-1, c.shape[-1]), np.repeat(ids, c.shape[1])))
         avg = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
-        keys = ["intra_cosine", "intra_euclidean", "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"]
-        md.append(f"| {family} | {method} | " + " | ".join(f"{avg[k]:.4f}" for k in keys) + " |")
-        rows.append([family, method] + [avg[k] for k in keys])
-    _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", "intra_cosine", "intra_euclidean",
-                                                     "intra_l1", "inter_cosine", "inter_euclidean", "inter_l1"], rows)
+        md.append(f"| {family} | {method} | " + " | ".join(f"{avg[k]:.4f}" for k in TABLE1_KEYS) + " |")
+        rows.append([family, method] + [avg[k] for k in TABLE1_KEYS])
+    _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", *TABLE1_KEYS], rows)
     ours = {paper_name(r[1]): dict(zip(TABLE1_KEYS, r[2:])) for r in rows if r[0] == TABLE1_FAMILY}
     return md + table1_against_paper(ours)
 
