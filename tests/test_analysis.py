@@ -358,6 +358,24 @@ def test_report_says_which_backbone_each_run_used(tmp_path):
     assert _backbone_note(mixed) == "RL backbone: brac_sac for focal; td3bc for gentle."
 
 
+def test_report_says_which_precision_each_run_really_ran_at(tmp_path):
+    """A bf16 config on a CPU without bf16 units trains in float32 (run.json's starts say so): the report must not
+    call it a bf16 run."""
+    from tcmrl.analysis.report import _precision_note
+
+    def run(cfg_prec, *ran):
+        d = tmp_path / f"{cfg_prec}-{'-'.join(ran) or 'none'}"
+        d.mkdir()
+        (d / "run.json").write_text(json.dumps({"starts": [{"matmul_precision": p} for p in ran]}))
+        return {"path": str(d), "cfg": {"matmul_precision": cfg_prec}}
+
+    assert _precision_note(run("ieee", "ieee")) == ""
+    assert _precision_note(run("bf16", "bf16")) == ", bf16 matmuls"
+    assert _precision_note(run("bf16", "ieee", "ieee")) == ", bf16 configured, ran exact float32 (no bf16 units)"
+    assert _precision_note(run("bf16", "bf16", "ieee")) == ", bf16 matmuls (some starts float32)"
+    assert _precision_note(run("bf16")) == ", bf16 matmuls"  # no record of the starts: the config's word
+
+
 def test_paper_table4_default_k_column_is_table2_tcmrl_where_spec_agrees():
     from tcmrl.paper import table2_returns, table4_subtrajectory_length
 

@@ -457,10 +457,11 @@ def test_keep_inflight_carries_a_run_across_a_machine_restart(data_file, tmp_pat
 def test_bf16_on_a_cpu_without_bf16_units_runs_exact_float32_and_says_so(data_file, tmp_path, monkeypatch):
     """oneDNN ignores bf16 matmul precision on a CPU without AVX512-BF16/AMX (and still reports bf16 support): a
     bf16 run there (a grid's setting, or a run resumed on another machine) warns, computes what an ``ieee`` run
-    computes, and records the precision it really ran at in run.json and train_summary.json."""
-    from tcmrl import train as train_mod
+    computes, and records the precision it really ran at in run.json, train_summary.json and its meta-test's
+    results.json."""
+    from tcmrl import nets
 
-    monkeypatch.setattr(train_mod, "bf16_matmul_supported", lambda: False)
+    monkeypatch.setattr(nets, "bf16_matmul_supported", lambda: False)
     with pytest.warns(UserWarning, match="no bf16 matmul units .* exact float32"):
         tr = Trainer(_cfg(data_file, steps=2, matmul_precision="bf16"), str(tmp_path / "bf16"))
     ref = Trainer(_cfg(data_file, steps=2), str(tmp_path / "ieee"))
@@ -470,6 +471,9 @@ def test_bf16_on_a_cpu_without_bf16_units_runs_exact_float32_and_says_so(data_fi
     assert json.load(open(tmp_path / "bf16" / "run.json"))["starts"][-1]["matmul_precision"] == "ieee"
     assert json.load(open(tmp_path / "bf16" / "train_summary.json"))["matmul_precision_effective"] == "ieee"
     assert json.load(open(tmp_path / "bf16" / "config.json"))["matmul_precision"] == "bf16"  # the run's setting
+    from tcmrl.evaluation import evaluate_run
+
+    assert evaluate_run(str(tmp_path / "bf16"), splits=("test",), eval_seeds=1)["matmul_precision"] == "ieee"
 
 
 @pytest.mark.parametrize("script", ["keep_inflight.sh", "archive_runs.sh"])

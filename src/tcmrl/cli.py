@@ -216,7 +216,7 @@ def cmd_rollout(args) -> int:
     from tcmrl.agent import Agent, read_split
     from tcmrl.envs import get_family
     from tcmrl.evaluation import meta_test, record_gif
-    from tcmrl.nets import matmul_precision
+    from tcmrl.nets import effective_matmul_precision, matmul_precision
 
     if args.episodes < 1:
         raise TcmrlError(f"--episodes must be >= 1, got {args.episodes}")
@@ -226,7 +226,7 @@ def cmd_rollout(args) -> int:
     tasks = args.task if args.task else list(fam.test_tasks)
     for k in tasks:
         fam.task_params(k)  # an unknown task id is one clear error
-    with matmul_precision(cfg.matmul_precision):
+    with matmul_precision(effective_matmul_precision(cfg.matmul_precision, agent.device)):
         res = meta_test(agent, fam, tasks, args.episodes - 1, cfg.explore_steps, seed=args.seed)
     t_r = fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps
     print(f"{cfg.method} ({cfg.variant}) on {cfg.family}, step {agent.step}: {args.episodes} episode(s) per task, "

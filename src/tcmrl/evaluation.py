@@ -186,8 +186,9 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     With ``eval_seeds`` k (default: the config's) every protocol runs with the seeds seed, ..., seed+k-1 and
     the returns, per-task returns and adaptation curves are their means (``return_per_eval_seed`` lists each
     seed's); the rollout contexts in ``contexts.npz`` are the first seed's. Writes ``eval/results.json``
-    (returns, adaptation curves, random-policy floor, timings per seed) and ``eval/contexts.npz`` (contexts
-    of every rollout episode and of offline trajectories).
+    (returns, adaptation curves, random-policy floor, timings per seed, the matmul precision the meta-test ran at:
+    the run's, unless this CPU lacks bf16 units) and ``eval/contexts.npz`` (contexts of every rollout episode and
+    of offline trajectories).
     """
     import os
     import time
@@ -197,10 +198,11 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     from tcmrl.envs import get_family
     from tcmrl.errors import ConfigError
     from tcmrl.files import atomic_path, ensure_dir, write_json
-    from tcmrl.nets import matmul_precision
+    from tcmrl.nets import effective_matmul_precision, matmul_precision
 
     agent = Agent.load(run_dir, device, test_variant=variant)
     cfg = agent.cfg
+    precision = effective_matmul_precision(cfg.matmul_precision, agent.device)  # the run's, as this machine runs it
     if threads or cfg.torch_threads:
         torch.set_num_threads(threads or cfg.torch_threads)
     n_seeds = cfg.eval_seeds if eval_seeds is None else eval_seeds
@@ -214,13 +216,13 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
                "variant": cfg.variant, "step": agent.step, "adapt_episodes": cfg.adapt_episodes,
                "explore_steps": fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps, "eval_seed": seed,
                "eval_seeds": seeds, "device": str(agent.device),
-               "torch_threads": torch.get_num_threads()}
+               "torch_threads": torch.get_num_threads(), "matmul_precision": precision}
     if variant is not None:  # a 'full' run meta-tested as a test-time variant: results in eval-<variant>/
         results["test_time_variant"] = variant
     arrays: dict[str, np.ndarray] = {}
     ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
     all_data = TaskData.from_dataset(ds, "all")
-    with matmul_precision(cfg.matmul_precision):  # the precision the run was trained at
+    with matmul_precision(precision):
         train_ctx = strategy_train_contexts(agent, ds, seed)
         for split in splits:
             ids = fam.test_tasks if split == "test" else fam.train_tasks

@@ -35,6 +35,14 @@ def bf16_matmul_supported() -> bool:
         return not torch.equal(a @ b, exact)
 
 
+def effective_matmul_precision(precision: str, device: torch.device | str) -> str:
+    """The precision matmuls really run at under ``matmul_precision(precision)`` on ``device``: "bf16" on a CPU
+    without bf16 units is exact float32 ("ieee"), which is what a run's records must say."""
+    if precision == "bf16" and torch.device(device).type == "cpu" and not bf16_matmul_supported():
+        return "ieee"
+    return precision
+
+
 @contextlib.contextmanager
 def matmul_precision(precision: str):
     """Run the block with float32 matmuls at ``precision`` ("ieee" | "bf16"), on the CPU and on CUDA

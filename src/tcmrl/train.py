@@ -38,7 +38,7 @@ from tcmrl.errors import ConfigError
 from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir, write_json
 from tcmrl.loggers import JsonlLogger, Loggers, TensorBoardLogger, make_loggers
 from tcmrl.methods import ContextBatch, TrainView, get_method
-from tcmrl.nets import bf16_matmul_supported, matmul_precision
+from tcmrl.nets import effective_matmul_precision, matmul_precision
 from tcmrl.optim import Adam
 from tcmrl.progress import progress_bar
 from tcmrl.rl import BACKBONES
@@ -158,11 +158,10 @@ class Trainer:
         self.device = agent.device if agent is not None else resolve_device(cfg.device)
         # what the matmuls really run at: a bf16 run (its config fixed for life) may resume on a CPU without bf16
         # units, where oneDNN ignores the setting; it goes on in exact float32, says so, and run.json records it
-        self.matmul_precision_effective = cfg.matmul_precision
-        if cfg.matmul_precision == "bf16" and self.device.type == "cpu" and not bf16_matmul_supported():
+        self.matmul_precision_effective = effective_matmul_precision(cfg.matmul_precision, self.device)
+        if self.matmul_precision_effective != cfg.matmul_precision:
             import warnings
 
-            self.matmul_precision_effective = "ieee"
             warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units (AMX or "
                           "AVX512-BF16), so its matmuls run in exact float32", stacklevel=2)
         self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)

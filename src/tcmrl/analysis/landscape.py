@@ -20,9 +20,9 @@ import os
 import numpy as np
 import torch
 
-from tcmrl.device import make_generator
+from tcmrl.device import make_generator, resolve_device
 from tcmrl.files import atomic_path, write_json
-from tcmrl.nets import matmul_precision
+from tcmrl.nets import effective_matmul_precision, matmul_precision
 
 
 def _filter_normalised(params: list[torch.Tensor], gen: torch.Generator) -> list[torch.Tensor]:
@@ -49,7 +49,7 @@ def landscape(run_dir: str, grid: int = 21, n_batches: int = 4, eps: float = 0.1
 
     cfg = load_config(os.path.join(run_dir, "config.json"))
     cfg = dataclasses.replace(cfg, data=resolve_data(run_dir, cfg, data), device=device or cfg.device)
-    with matmul_precision(cfg.matmul_precision):
+    with matmul_precision(effective_matmul_precision(cfg.matmul_precision, resolve_device(cfg.device))):
         return _landscape(run_dir, cfg, grid, n_batches, eps, seed, out_dir)
 
 

@@ -610,6 +610,19 @@ def table8_cost_section(ctx: ReportContext) -> list[str]:
     return md
 
 
+def _precision_note(run: dict) -> str:
+    """", bf16 matmuls" for a run whose training ran them; a run configured bf16 on a CPU without bf16 units
+    (run.json's starts record the precision each start really ran at) says it ran in exact float32."""
+    if run["cfg"].get("matmul_precision", "ieee") == "ieee":
+        return ""
+    info = os.path.join(run["path"], RUN_INFO)
+    starts = read_json_object(info, "run info").get("starts", []) if os.path.exists(info) else []
+    ran = {s["matmul_precision"] for s in starts if "matmul_precision" in s}
+    if ran == {"ieee"}:
+        return ", bf16 configured, ran exact float32 (no bf16 units)"
+    return ", bf16 matmuls" + (" (some starts float32)" if "ieee" in ran else "")
+
+
 def _threads_cell(rs: list[dict]) -> str:
     """The torch thread counts the runs' meta-tests used: "1", "1-2", "?" where a results.json lacks them."""
     ts = {r["res"].get("torch_threads") for r in rs}
@@ -692,12 +705,11 @@ def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
           "the mean over seeds (one seed: no interval; two: marked). Paper values from its Table 2 (6 seeds).", ""]
     for section in SECTIONS:
         md += section(ctx)
-    prec = lambda r: ", bf16 matmuls" if r["cfg"].get("matmul_precision", "ieee") != "ieee" else ""  # noqa: E731
     swept = lambda r: "".join(f", {k}={v}" for k, v in r["swept"].items())  # noqa: E731
     bb = lambda r: r["cfg"].get("backbone", "brac_sac")  # noqa: E731
     md += ["", "Runs:", ""] + [f"- `{_eval_dir(r) if 'test_time_variant' in r['res'] else r['path']}` "
                                  f"({r['cfg']['method']}, {r['variant']}{swept(r)}, seed "
-                                 f"{r['cfg']['seed']}, step {r['res']['step']}{prec(r)}, backbone {bb(r)})"
+                                 f"{r['cfg']['seed']}, step {r['res']['step']}{_precision_note(r)}, backbone {bb(r)})"
                                  for r in runs]
     path = os.path.join(out_dir, "report.md")
     with atomic_open(path) as fh:

@@ -212,7 +212,7 @@ def fingerprint(path: str, legacy: bool = False) -> str:
 
 def has_fingerprint(path: str, want: str) -> bool:
     """Whether the dataset at ``path`` is the one recorded as ``want`` (today's fingerprint or a legacy one)."""
-    return want in (fingerprint(path), fingerprint(path, legacy=True))
+    return fingerprint(path) == want or fingerprint(path, legacy=True) == want  # the legacy one only if needed
 
 
 def read_split(path: str) -> dict:
