@@ -25,6 +25,52 @@ def test_context_metrics_hand_computed():
     assert m["inter_l1"] == pytest.approx(2.5)
 
 
+def _geometry_by_loops(c, scal):
+    """context_geometry written out: a loop over dimensions, tasks and contexts; PCA from the covariance matrix."""
+    T, k, z = c.shape
+    pts = [c[t, i] for t in range(T) for i in range(k)]
+    mean = sum(pts) / len(pts)
+    sd = [np.sqrt(sum((p[d] - mean[d]) ** 2 for p in pts) / len(pts)) for d in range(z)]
+    total = sum(float((p - mean) @ (p - mean)) for p in pts)
+    within = 0.0
+    for t in range(T):
+        mu_t = c[t].mean(0)
+        within += sum(float((c[t, i] - mu_t) @ (c[t, i] - mu_t)) for i in range(k))
+    cent = np.array([c[t].mean(0) - mean for t in range(T)])
+    cov = sum(np.outer(x, x) for x in cent)
+    w, v = np.linalg.eigh(cov)
+    pc1 = [float(x @ v[:, -1]) for x in cent]
+    rank = lambda a: np.argsort(np.argsort(a)).astype(float)  # noqa: E731 (no ties in random data)
+    r1, r2 = rank(pc1), rank(scal)
+    rho = float(np.corrcoef(r1, r2)[0, 1])
+    return {"constant_dims": sum(s < 0.01 * max(sd) for s in sd),
+            "offset_ratio": float(np.linalg.norm(mean) / np.sqrt(total / len(pts))),
+            "between_task_share": 1 - within / total, "pc1_share": float(w[-1] / w.sum()),
+            "pc1_task_rank_corr": abs(rho)}
+
+
+def test_context_geometry_against_loops_and_by_hand():
+    from tcmrl.analysis.contexts import context_geometry
+
+    rng = np.random.default_rng(3)
+    c = rng.normal(size=(7, 4, 5))
+    c[..., 2] = 0.9995 + 1e-4 * rng.random((7, 4))  # a saturated unit: constant over every context
+    scal = rng.random(7)
+    got, want = context_geometry(c, scal), _geometry_by_loops(c, scal)
+    assert got.keys() == want.keys() and got["constant_dims"] == want["constant_dims"] == 1
+    for key in want:
+        assert got[key] == pytest.approx(want[key], rel=1e-9, abs=1e-12), key
+    # by hand: 3 tasks on a line x = v (one context each at the centroid, two others +-0.1 in y), offset (0, 0, 5)
+    v = np.array([0.0, 1.0, 2.0])
+    hand = np.array([[[x, 0, 5], [x, 0.1, 5], [x, -0.1, 5]] for x in v])
+    g = context_geometry(hand, -v)
+    assert g["constant_dims"] == 1 and g["pc1_share"] == pytest.approx(1.0) and g["pc1_task_rank_corr"] == 1.0
+    # total variance per context: x 2/3, y 0.02/3; between tasks: 2/3
+    assert g["between_task_share"] == pytest.approx((2 / 3) / (2 / 3 + 0.02 / 3))
+    assert g["offset_ratio"] == pytest.approx(np.hypot(1, 5) / np.sqrt(2 / 3 + 0.02 / 3))
+    assert "pc1_task_rank_corr" not in context_geometry(hand)
+
+
 def test_online_context_identification_by_hand():
     # 3 tasks with offline centroids at 0, 10 and 20 on a line (two offline contexts each, ids unsorted input order)
     off = np.array([[[0.0], [0.0]], [[9.0], [11.0]], [[20.0], [20.0]]])
@@ -105,7 +151,8 @@ def test_sweep_local_and_report(tiny_sweep):
     blocker.write_text("keep")
     assert main(["report", runs[0], "--out", str(blocker)]) == 2  # --out is a file: one line, nothing overwritten
     assert blocker.read_text() == "keep"
-    for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "online_contexts.csv"):
+    for f in ("adaptation-point-robot.png", "tsne-point-robot-tcmrl.png", "table1.csv", "context_geometry.csv",
+              "online_contexts.csv"):
         assert os.path.exists(out / "runs" / "report" / f), f
     # a second sweep skips finished trials
     mtime = os.path.getmtime(os.path.join(runs[0], "eval", "results.json"))

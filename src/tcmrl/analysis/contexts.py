@@ -1,4 +1,4 @@
-"""Intra-task similarity and inter-task distinctness of contexts (paper Table 1), and t-SNE plots.
+"""Intra-task similarity and inter-task distinctness of contexts (paper Table 1), their geometry, and t-SNE plots.
 
 Given trajectory contexts with task labels: means over all same-task pairs (intra) and all
 different-task pairs (inter) of cosine similarity, Euclidean distance and L1 distance.
@@ -29,6 +29,40 @@ def context_metrics(contexts: np.ndarray, labels: np.ndarray) -> dict[str, float
         v = m[iu]
         out[f"intra_{name}"] = float(v[same].mean()) if same.any() else float("nan")
         out[f"inter_{name}"] = float(v[~same].mean()) if (~same).any() else float("nan")
+    return out
+
+
+def context_geometry(contexts: np.ndarray, task_scalar: np.ndarray | None = None) -> dict[str, float]:
+    """What lies under Table 1's cosines: contexts (T, k, z), k offline-trajectory contexts of each of T tasks.
+
+    Cosine similarity is measured from the origin, so an offset shared by every context (a tanh unit
+    saturated at ±1 for all tasks) makes different tasks look alike however well they are ordered. Returns
+    ``constant_dims`` (dimensions whose spread over all contexts is < 1% of the widest one's: they carry
+    only the offset), ``offset_ratio`` (norm of the mean context over the RMS distance to it: well above 1,
+    the cosines see mostly the offset), ``between_task_share`` (the share of the contexts' variance that lies
+    between task centroids, η²), ``pc1_share`` (the share of the centroids' variance on their first principal
+    component: near 1 for a family whose tasks differ by one parameter, if the contexts follow it) and, given
+    one scalar task parameter per task (``task_scalar`` (T,): a velocity, a wind component),
+    ``pc1_task_rank_corr`` (|Spearman ρ| between the centroids' first principal coordinate and that
+    parameter: 1 when the contexts' main axis orders the tasks as the parameter does; meaningless for a
+    parameter on a full circle).
+    """
+    c = np.asarray(contexts, dtype=np.float64)
+    flat = c.reshape(-1, c.shape[-1])
+    mean = flat.mean(0)
+    spread = flat.std(0)
+    total = ((flat - mean) ** 2).sum()
+    cent = c.mean(1) - mean
+    _, sv, vt = np.linalg.svd(cent, full_matrices=False)
+    sv = sv ** 2
+    out = {"constant_dims": int((spread < 0.01 * spread.max()).sum()),
+           "offset_ratio": float(np.linalg.norm(mean) / max(np.sqrt(total / len(flat)), 1e-12)),
+           "between_task_share": float(1 - ((c - c.mean(1, keepdims=True)) ** 2).sum() / max(total, 1e-300)),
+           "pc1_share": float(sv[0] / max(sv.sum(), 1e-300))}
+    if task_scalar is not None:
+        from scipy.stats import spearmanr
+
+        out["pc1_task_rank_corr"] = float(abs(spearmanr(cent @ vt[0], np.asarray(task_scalar)).statistic))
     return out
 
 

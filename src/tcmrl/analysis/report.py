@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tcmrl.agent import RUN_INFO
-from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
+from tcmrl.analysis.contexts import context_geometry, context_metrics, online_context_identification, plot_tsne
 from tcmrl.config import config_from_dict, make_train_config, read_json_object, test_time_variant
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
@@ -463,19 +463,36 @@ def table1_contexts_section(ctx: ReportContext) -> list[str]:
            "Offline trajectory contexts (10 per task, all tasks). Intra: same-task pairs; inter: different tasks.",
            "", "| family | method | intra cos ↑ | intra euclid ↓ | intra L1 ↓ | inter cos ↓ | inter euclid ↑ | "
            "inter L1 ↑ |", "|---|---|---|---|---|---|---|---|"]
-    rows = []
+    rows, geo_rows = [], []
     for (family, method), rs in sorted(main.items()):
-        ms = []
+        ms, gs = [], []
         for r in rs:
             z = load_contexts(r)
             c, ids = z["offline_contexts"], z["offline_task_ids"]
             ms.append(context_metrics(c.reshape(-1, c.shape[-1]), np.repeat(ids, c.shape[1])))
+            gs.append(context_geometry(c, z["offline_task_scalar"] if "offline_task_scalar" in z else None))
         avg = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
         md.append(f"| {family} | {method} | " + " | ".join(f"{avg[k]:.4f}" for k in TABLE1_KEYS) + " |")
         rows.append([family, method] + [avg[k] for k in TABLE1_KEYS])
+        geo_rows.append([family, method] + [float(np.mean([g[k] for g in gs])) if k in gs[0] else float("nan")
+                                            for k in GEOMETRY_KEYS])
     _write_csv(os.path.join(out_dir, "table1.csv"), ["family", "method", *TABLE1_KEYS], rows)
+    _write_csv(os.path.join(out_dir, "context_geometry.csv"), ["family", "method", *GEOMETRY_KEYS], geo_rows)
     ours = {paper_name(r[1]): dict(zip(TABLE1_KEYS, r[2:])) for r in rows if r[0] == TABLE1_FAMILY}
-    return md + table1_against_paper(ours)
+    md += table1_against_paper(ours)
+    md += ["", "Under the cosines (`context_geometry`, same contexts): cosine is measured from the origin, so a shared "
+           "offset (e.g. tanh units saturated for every task: constant dims) makes distinct tasks look alike; "
+           "between-task share = η², the share of the contexts' variance between task centroids; PC1 share and "
+           "|ρ(PC1, task parameter)| (Spearman): how much of the centroids' spread lies on one axis and whether it "
+           "orders the tasks by their parameter.", "",
+           "| family | method | constant dims | offset / spread | between-task share | PC1 share | |ρ(PC1, task)| |",
+           "|---|---|---|---|---|---|---|"]
+    md += [f"| {f} | {m} | {g[0]:.1f} | {g[1]:.2f} | {g[2]:.3f} | {g[3]:.3f} | "
+           + ("" if np.isnan(g[4]) else f"{g[4]:.3f}") + " |" for f, m, *g in geo_rows]
+    return md
+
+
+GEOMETRY_KEYS = ["constant_dims", "offset_ratio", "between_task_share", "pc1_share", "pc1_task_rank_corr"]
 
 
 def table1_against_paper(ours: dict[str, dict[str, float]]) -> list[str]:
