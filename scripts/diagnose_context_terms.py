@@ -1,0 +1,97 @@
+"""What each TCMRL term does to the contexts at a run's checkpoint (read-only; nothing is written or stepped).
+
+For a few meta-batches of the run's own sampler:
+- per term (L_r, L_s, L_Dm, L_Cm, L_For, L_Back, L_Inv and their sum, with the run's weights), the gradient g of
+  the term with respect to the encoder's pre-tanh outputs u of every context transition: its norm beside the
+  sum's, and the outward push per unit, mean(-g * sign(u)) / mean|g| (> 0: a descent step grows |u|, towards
+  saturation), averaged over the live units and over the constant ones (spread < 1% of the widest);
+- L_Cm's target against the context distance (Eq. 9 asks d_Cm^2 = ||c_i - c_j||^2): their means over the
+  method's own pairs, by same-task pairs and different-task pairs, and the share of different-task pairs whose
+  d_Cm is below the distance (there L_Cm pulls the two contexts together);
+- the Adam step of the encoder's output layer, |m_hat / sqrt(v_hat)| per row, live against constant units.
+
+    python scripts/diagnose_context_terms.py runs/v2/cheetah-vel/tcmrl-full/seed0 [--batches 3]
+
+Copy a run that is still training first (cp -r RUN /tmp/snap): the run is opened with its lock.
+"""
+
+import argparse
+import dataclasses
+
+import numpy as np
+import torch
+
+from tcmrl.config import load_config
+from tcmrl.methods.tcmrl import characteristic_metric, draw_cm_triples
+from tcmrl.train import Trainer
+
+TERMS = {"L_r": dict(w_s=0, w_dm=0, w_cm=0, w_cycl=0), "L_s": dict(w_r=0, w_dm=0, w_cm=0, w_cycl=0),
+         "L_Dm": dict(w_r=0, w_s=0, w_cm=0, w_cycl=0), "L_Cm": dict(w_r=0, w_s=0, w_dm=0, w_cycl=0),
+         "L_For": dict(w_r=0, w_s=0, w_dm=0, w_cm=0, use_back=False, use_inv=False),
+         "L_Back": dict(w_r=0, w_s=0, w_dm=0, w_cm=0, use_for=False, use_inv=False),
+         "L_Inv": dict(w_r=0, w_s=0, w_dm=0, w_cm=0, use_for=False, use_back=False), "sum": {}}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("run")
+    p.add_argument("--batches", type=int, default=3)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    tr = Trainer(load_config(f"{a.run}/config.json"), a.run, resume=True, read_only=True)
+    if tr.cfg.method != "tcmrl":
+        raise SystemExit(f"{a.run}: a {tr.cfg.method} run; this looks at TCMRL's terms")
+    out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
+    cap = {}
+    out_layer.register_forward_hook(lambda m, i, o: cap.__setitem__("u", o))
+    base, grads, cm = tr.method.cfg, {k: [] for k in TERMS}, []
+    for b_i in range(a.batches):
+        rl, ctx = tr.sample()
+        for name, over in TERMS.items():
+            tr.method.cfg = dataclasses.replace(base, **over)
+            b = tr.context_batch(rl, ctx, np.random.default_rng([b_i, 1]), torch.Generator().manual_seed(b_i))
+            b.train = False
+            g, = torch.autograd.grad(tr.method.loss(b)[0], cap["u"])
+            u = cap["u"].detach()
+            grads[name].append((g.reshape(-1, u.shape[-1]), u.reshape(-1, u.shape[-1])))
+        with torch.no_grad():
+            B, J, _, z = b.c_t.shape
+            c = b.c_seq.reshape(B * J, z)
+            i, j, k, case = draw_cm_triples(B, J, B * J, np.random.default_rng(b_i))
+            n = min(base.cm_anchor, rl["obs"].shape[1])
+            kt = torch.as_tensor(k, device=c.device)
+            d_cm = characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
+                                         rl["act"][kt, :n])
+            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J)))
+    tr.method.cfg = base
+    u_all = torch.cat([u for _, u in grads["sum"]])
+    spread = torch.tanh(u_all).std(0)
+    live = spread >= 0.01 * spread.max()
+    print(f"{a.run}: step {tr.step}; {int(live.sum())} live units, {int((~live).sum())} constant; mean |u| "
+          f"{float(u_all.abs().mean(0)[live].mean()):.2f} live, "
+          + (f"{float(u_all.abs().mean(0)[~live].mean()):.2f} constant" if (~live).any() else "no constant unit"))
+    ref = torch.cat([g for g, _ in grads["sum"]]).norm()
+    for name in TERMS:
+        g, u = (torch.cat(x) for x in zip(*grads[name]))
+        push = (-(g * torch.sign(u))).mean(0) / g.abs().mean(0).clamp_min(1e-30)
+        print(f"  {name:6s} |g| / |g_sum| {float(g.norm() / ref):.3f}; outward push: live units "
+              f"{float(push[live].mean()):+.3f}"
+              + (f", constant units {float(push[~live].mean()):+.3f}" if (~live).any() else ""))
+    d_cm, d, same = (torch.cat(x) for x in zip(*cm))
+    print(f"  L_Cm pairs: same task d_Cm {float(d_cm[same].mean()):.3f} vs ||c_i - c_j|| {float(d[same].mean()):.3f}; "
+          f"different tasks d_Cm {float(d_cm[~same].mean()):.3f} vs {float(d[~same].mean()):.3f}, correlation "
+          f"{float(np.corrcoef(d_cm[~same].cpu(), d[~same].cpu())[0, 1]):.3f}, d_Cm below the distance in "
+          f"{float((d_cm[~same] < d[~same]).double().mean()):.3f} of them")
+    w = out_layer.weight
+    st = tr.opt.state.get(next(i for i, q in enumerate(tr.opt.params) if q is w))
+    if st is not None:
+        b1, b2 = tr.opt.betas
+        t = float(st["step"])
+        step = (st["exp_avg"] / (1 - b1 ** t)) / ((st["exp_avg_sq"] / (1 - b2 ** t)).sqrt() + tr.opt.eps)
+        per_row = step.abs().mean(1)
+        print(f"  Adam |m/sqrt(v)| of the output layer's rows: live {float(per_row[live].mean()):.3f}"
+              + (f", constant {float(per_row[~live].mean()):.3f}" if (~live).any() else ""))
+
+
+if __name__ == "__main__":
+    main()
