@@ -32,6 +32,14 @@ TERMS = {"L_r": dict(w_s=0, w_dm=0, w_cm=0, w_cycl=0), "L_s": dict(w_r=0, w_dm=0
          "L_Inv": dict(w_r=0, w_s=0, w_dm=0, w_cm=0, use_for=False, use_back=False), "sum": {}}
 
 
+def _d_cm_l1(method, c_i, c_j, obs, act) -> torch.Tensor:
+    """d_Cm as ``characteristic_metric`` computes it but with the state estimates' difference in L1."""
+    n = obs.shape[1]
+    x = [torch.cat([obs, act, c[:, None, :].expand(-1, n, -1)], -1) for c in (c_i, c_j)]
+    return ((method.r_est(x[0]) - method.r_est(x[1])).abs().squeeze(-1)
+            + (method.s_est(x[0]) - method.s_est(x[1])).abs().sum(-1)).mean(-1)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("run")
@@ -62,7 +70,8 @@ def main() -> None:
             kt = torch.as_tensor(k, device=c.device)
             d_cm = characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
                                          rl["act"][kt, :n])
-            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J)))
+            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J),
+                       _d_cm_l1(tr.method, c[i], c[j], rl["obs"][kt, :n], rl["act"][kt, :n])))
     tr.method.cfg = base
     u_all = torch.cat([u for _, u in grads["sum"]])
     spread = torch.tanh(u_all).std(0)
@@ -77,11 +86,12 @@ def main() -> None:
         print(f"  {name:6s} |g| / |g_sum| {float(g.norm() / ref):.3f}; outward push: live units "
               f"{float(push[live].mean()):+.3f}"
               + (f", constant units {float(push[~live].mean()):+.3f}" if (~live).any() else ""))
-    d_cm, d, same = (torch.cat(x) for x in zip(*cm))
+    d_cm, d, same, d_l1 = (torch.cat(x) for x in zip(*cm))
     print(f"  L_Cm pairs: same task d_Cm {float(d_cm[same].mean()):.3f} vs ||c_i - c_j|| {float(d[same].mean()):.3f}; "
           f"different tasks d_Cm {float(d_cm[~same].mean()):.3f} vs {float(d[~same].mean()):.3f}, correlation "
           f"{float(np.corrcoef(d_cm[~same].cpu(), d[~same].cpu())[0, 1]):.3f}, d_Cm below the distance in "
-          f"{float((d_cm[~same] < d[~same]).double().mean()):.3f} of them")
+          f"{float((d_cm[~same] < d[~same]).double().mean()):.3f} of them; with the state term in L1 (Eq. 7 names "
+          f"no norm): different tasks {float(d_l1[~same].mean()):.3f}")
     w = out_layer.weight
     st = tr.opt.state.get(next(i for i, q in enumerate(tr.opt.params) if q is w))
     if st is not None:
