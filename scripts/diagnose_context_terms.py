@@ -12,7 +12,8 @@ For a few meta-batches of the run's own sampler:
 
     python scripts/diagnose_context_terms.py runs/v2/cheetah-vel/tcmrl-full/seed0 [--batches 3]
 
-Copy a run that is still training first (cp -r RUN /tmp/snap): the run is opened with its lock.
+The run is opened read-only (no lock, nothing written), so a run still training can be read as it goes: its
+checkpoint is replaced atomically. It loads the run's whole dataset, as training does (cheetah `fast`: 3.4 GB).
 """
 
 import argparse

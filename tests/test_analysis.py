@@ -132,6 +132,36 @@ def tiny_sweep(tmp_path_factory):
     return out, runs
 
 
+def test_context_diagnostic_scripts_read_a_checkpoint_as_evaluate_does(tiny_sweep):
+    """scripts/diagnose_context_geometry.py computes the contexts ``tcmrl evaluate`` wrote (same checkpoint, same
+    draws), and scripts/diagnose_context_terms.py splits the encoder's gradient by TCMRL's terms."""
+    import subprocess
+    import sys
+
+    from tcmrl.analysis.contexts import context_geometry
+
+    _, runs = tiny_sweep
+    run = next(r for r in runs if "tcmrl" in r)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def script(name):
+        p = subprocess.run([sys.executable, os.path.join(root, "scripts", name), run], capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        return p.stdout
+
+    z = np.load(os.path.join(run, "eval", "contexts.npz"))
+    c = z["offline_contexts"]
+    out = script("diagnose_context_geometry.py")
+    for line, m in (("table 1", context_metrics(c.reshape(-1, c.shape[-1]), np.repeat(z["offline_task_ids"],
+                                                                                        c.shape[1]))),
+                    ("geometry", context_geometry(c, z["offline_task_scalar"]))):
+        assert f"  {line}: " + ", ".join(f"{k} {v:.4g}" for k, v in m.items()) in out.splitlines()
+    terms = script("diagnose_context_terms.py")
+    assert "  sum    |g| / |g_sum| 1.000" in terms and "L_Cm pairs: same task d_Cm" in terms
+    for t in ("L_r", "L_s", "L_Dm", "L_Cm", "L_For", "L_Back", "L_Inv"):
+        assert f"  {t:6s} |g| / |g_sum| " in terms
+
+
 def test_sweep_local_and_report(tiny_sweep):
     out, runs = tiny_sweep
     assert len(runs) == 4 and all(os.path.exists(os.path.join(r, "eval", "results.json")) for r in runs)
