@@ -6,6 +6,7 @@ computes them. Cheap enough to watch a run in training (it reads the checkpoint,
 """
 
 import argparse
+import sys
 
 import numpy as np
 import torch
@@ -14,6 +15,7 @@ from tcmrl.agent import Agent, read_split, resolve_data
 from tcmrl.analysis.contexts import context_geometry, context_metrics
 from tcmrl.data import TaskData, load
 from tcmrl.envs import get_family
+from tcmrl.errors import TcmrlError
 from tcmrl.evaluation import offline_trajectory_contexts
 
 
@@ -40,4 +42,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except TcmrlError as e:  # bad input: one line, status 2, as the CLI
+        sys.exit(print(f"diagnose_context_geometry.py: error: {e}", file=sys.stderr) or 2)

@@ -18,11 +18,13 @@ checkpoint is replaced atomically. It loads the run's whole dataset, as training
 
 import argparse
 import dataclasses
+import sys
 
 import numpy as np
 import torch
 
 from tcmrl.config import load_config
+from tcmrl.errors import TcmrlError
 from tcmrl.methods.tcmrl import characteristic_metric, draw_cm_triples
 from tcmrl.train import Trainer
 
@@ -47,9 +49,10 @@ def main() -> None:
     p.add_argument("--batches", type=int, default=3)
     a = p.parse_args()
     torch.set_num_threads(1)
-    tr = Trainer(load_config(f"{a.run}/config.json"), a.run, resume=True, read_only=True)
-    if tr.cfg.method != "tcmrl":
-        raise SystemExit(f"{a.run}: a {tr.cfg.method} run; this looks at TCMRL's terms")
+    cfg = load_config(f"{a.run}/config.json")
+    if cfg.method != "tcmrl":
+        raise TcmrlError(f"{a.run}/config.json: method {cfg.method!r}; this looks at TCMRL's terms")
+    tr = Trainer(cfg, a.run, resume=True, read_only=True)
     out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
     cap = {}
     out_layer.register_forward_hook(lambda m, i, o: cap.__setitem__("u", o))
@@ -105,4 +108,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except TcmrlError as e:  # bad input: one line, status 2, as the CLI
+        sys.exit(print(f"diagnose_context_terms.py: error: {e}", file=sys.stderr) or 2)
