@@ -476,6 +476,27 @@ def test_bf16_on_a_cpu_without_bf16_units_runs_exact_float32_and_says_so(data_fi
     assert evaluate_run(str(tmp_path / "bf16"), splits=("test",), eval_seeds=1)["matmul_precision"] == "ieee"
 
 
+def test_midrun_eval_meta_tests_a_copy_and_archives_its_results(data_file, tmp_path):
+    """scripts/midrun_eval.sh: the run is left as it was, the copy's meta-test and report land in
+    MIDRUN_DIR/<family>/<method-variant>/<seed>/step-N/, and a second read of the same step is refused (exit 2)."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = tmp_path / "runs" / "point-robot" / "tcmrl-full" / "seed0"
+    Trainer(_cfg(data_file, steps=4, eval_every=0), str(run)).fit(progress=False)
+    before = sorted(os.listdir(run))
+    env = {**os.environ, "MIDRUN_DIR": str(tmp_path / "midrun")}
+    cmd = ["bash", os.path.join(root, "scripts", "midrun_eval.sh"), str(run), "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    step_dir = tmp_path / "midrun" / "point-robot" / "tcmrl-full" / "seed0" / "step-4"
+    res = json.load(open(step_dir / "eval" / "results.json"))
+    assert res["step"] == 4 and res["eval_seeds"] == [0] and "offline_context_return" in res["ood"]
+    assert (step_dir / "eval" / "contexts.npz").exists() and "## Table 1" in (step_dir / "report.md").read_text()
+    assert sorted(os.listdir(step_dir)) == ["config.json", "eval", "metrics.csv", "report.md", "run.json", "split.json"]
+    assert sorted(os.listdir(run)) == before and not (run / "eval").exists()  # the run itself is untouched
+    again = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    assert again.returncode == 2 and "exists already" in again.stderr
+
+
 @pytest.mark.parametrize("script", ["keep_inflight.sh", "archive_runs.sh"])
 def test_evidence_scripts_refuse_an_unwritable_destination(script, tmp_path):
     """An EVIDENCE_DIR that cannot be written (here: below a plain file, which stops root too) is one line naming
