@@ -5,7 +5,7 @@ computes them. Cheap enough to watch a run in training (it reads the checkpoint,
     python scripts/diagnose_context_geometry.py runs/v2/hopper-rand-params/tcmrl-full/seed0 [--data PATH]
 """
 
-import argparse
+import os
 import sys
 
 import numpy as np
@@ -13,6 +13,7 @@ import torch
 
 from tcmrl.agent import Agent, read_split, resolve_data
 from tcmrl.analysis.contexts import context_geometry, context_metrics
+from tcmrl.cli import POSITIVE, _Parser
 from tcmrl.data import TaskData, load
 from tcmrl.envs import get_family
 from tcmrl.errors import TcmrlError
@@ -20,10 +21,10 @@ from tcmrl.evaluation import offline_trajectory_contexts
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
     p.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
-    p.add_argument("--per-task", type=int, default=10)
+    p.add_argument("--per-task", type=POSITIVE, default=10)
     a = p.parse_args()
     torch.set_num_threads(1)
     agent = Agent.load(a.run)

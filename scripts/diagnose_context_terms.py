@@ -16,13 +16,14 @@ The run is opened read-only (no lock, nothing written), so a run still training 
 checkpoint is replaced atomically. It loads the run's whole dataset, as training does (cheetah `fast`: 3.4 GB).
 """
 
-import argparse
 import dataclasses
+import os
 import sys
 
 import numpy as np
 import torch
 
+from tcmrl.cli import POSITIVE, _Parser
 from tcmrl.config import load_config
 from tcmrl.errors import TcmrlError
 from tcmrl.methods.tcmrl import characteristic_metric, draw_cm_triples
@@ -44,9 +45,9 @@ def _d_cm_l1(method, c_i, c_j, obs, act) -> torch.Tensor:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
-    p.add_argument("--batches", type=int, default=3)
+    p.add_argument("--batches", type=POSITIVE, default=3)
     a = p.parse_args()
     torch.set_num_threads(1)
     cfg = load_config(f"{a.run}/config.json")

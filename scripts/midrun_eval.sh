@@ -30,6 +30,8 @@ case "$run" in  # the run's path below runs/ (runs/v2/F/M-V/seedS -> v2/F/M-V/se
 esac
 out="${MIDRUN_DIR:-evidence/midrun}/$rel/step-$step"
 [ -e "$out" ] && { echo "midrun_eval: $out exists already (step $step was read before)" >&2; exit 2; }
+mkdir -p "$(dirname "$out")" 2>/dev/null && [ -w "$(dirname "$out")" ] \
+  || { echo "midrun_eval: cannot write to $(dirname "$out")" >&2; exit 2; }  # before the minutes of meta-testing
 echo "midrun_eval: $run at step $step -> $out"
 "$py" -m tcmrl evaluate "$copy" --offline --threads 1 --eval-seeds "$seeds" --data "$data"
 "$py" -m tcmrl report "$copy" --out "$copy/report" --no-tsne > /dev/null
