@@ -36,14 +36,6 @@ TERMS = {"L_r": dict(w_s=0, w_dm=0, w_cm=0, w_cycl=0), "L_s": dict(w_r=0, w_dm=0
          "L_Inv": dict(w_r=0, w_s=0, w_dm=0, w_cm=0, use_for=False, use_back=False), "sum": {}}
 
 
-def _d_cm_l1(method, c_i, c_j, obs, act) -> torch.Tensor:
-    """d_Cm as ``characteristic_metric`` computes it but with the state estimates' difference in L1."""
-    n = obs.shape[1]
-    x = [torch.cat([obs, act, c[:, None, :].expand(-1, n, -1)], -1) for c in (c_i, c_j)]
-    return ((method.r_est(x[0]) - method.r_est(x[1])).abs().squeeze(-1)
-            + (method.s_est(x[0]) - method.s_est(x[1])).abs().sum(-1)).mean(-1)
-
-
 def main() -> None:
     p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
@@ -73,10 +65,9 @@ def main() -> None:
             i, j, k, case = draw_cm_triples(B, J, B * J, np.random.default_rng(b_i))
             n = min(base.cm_anchor, rl["obs"].shape[1])
             kt = torch.as_tensor(k, device=c.device)
-            d_cm = characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
-                                         rl["act"][kt, :n])
-            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J),
-                       _d_cm_l1(tr.method, c[i], c[j], rl["obs"][kt, :n], rl["act"][kt, :n])))
+            d_cm, d_l1 = (characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
+                                                rl["act"][kt, :n], norm) for norm in ("l2", "l1"))
+            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J), d_l1))
     tr.method.cfg = base
     u_all = torch.cat([u for _, u in grads["sum"]])
     spread = torch.tanh(u_all).std(0)

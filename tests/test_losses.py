@@ -138,8 +138,8 @@ def test_estimator_losses_match_loop():
 # -- L_Cm (Eq. 5-9) ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("detach", [True, False])
-def test_characteristic_metric_loss_matches_loop(detach):
+@pytest.mark.parametrize("detach,state_norm", [(True, "l2"), (False, "l2"), (True, "l1"), (False, "l1")])
+def test_characteristic_metric_loss_matches_loop(detach, state_norm):
     g = torch.Generator().manual_seed(2)
     N, P, n, o, a, z = 6, 7, 4, 3, 2, 5
     r_est, s_est = mlp(o + a + z, 1, 8, 1), mlp(o + a + z, o, 8, 1)
@@ -164,7 +164,9 @@ def test_characteristic_metric_loss_matches_loop(detach):
                 r_acc_i, r_acc_j = r_est(xi)[0] - r_true, r_est(xj)[0] - r_true
                 s_acc_i = (so[p, t] + s_est(xi)) - s_true
                 s_acc_j = (so[p, t] + s_est(xj)) - s_true
-                dcm = dcm + abs(r_acc_i - r_acc_j) + torch.sqrt(((s_acc_i - s_acc_j) ** 2).sum())
+                ds = s_acc_i - s_acc_j
+                s_term = torch.sqrt((ds ** 2).sum()) if state_norm == "l2" else ds.abs().sum()
+                dcm = dcm + abs(r_acc_i - r_acc_j) + s_term
             dcm = dcm / n
             if detach:
                 dcm = dcm.detach()
@@ -174,7 +176,7 @@ def test_characteristic_metric_loss_matches_loop(detach):
 
     # avoid i == j pairs for the sqrt in the slow loop's gradient
     j = torch.where(i == j, (j + 1) % N, j)
-    v, gv = _grad(lambda cc: characteristic_metric_loss(r_est, s_est, cc, i, j, so, sa, detach), c)
+    v, gv = _grad(lambda cc: characteristic_metric_loss(r_est, s_est, cc, i, j, so, sa, detach, state_norm), c)
     s, gs = _grad(slow, c)
     torch.testing.assert_close(v, s)
     torch.testing.assert_close(gv[0], gs[0])

@@ -32,6 +32,7 @@ from tcmrl.methods.focal import DistanceMetricConfig, dm_loss
 from tcmrl.nets import mlp
 
 CASES = ("all_equal", "two_equal", "all_distinct")
+STATE_NORMS = {"l2": 2, "l1": 1}  # d_Cm's norm of the state estimates' difference (``cm_state_norm``)
 
 
 # -- L_r, L_s (Eq. 2) ----------------------------------------------------------------------------
@@ -91,25 +92,31 @@ def draw_cm_triples(n_tasks: int, per_task: int, n_pairs: int, rng: np.random.Ge
     return ta * J + ja, tb * J + jb, tk, realised
 
 
-def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act) -> torch.Tensor:
-    """d_Cm for each pair: (P,) from contexts (P, z) and anchor transitions (P, n, .)."""
+def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm: str = "l2") -> torch.Tensor:
+    """d_Cm for each pair: (P,) from contexts (P, z) and anchor transitions (P, n, .).
+
+    ``state_norm``: the norm of the state estimates' difference, "l2" (SPEC §4) or "l1" (Eq. 7 names none).
+    """
     n = anchor_obs.shape[1]
     c = torch.stack([c_i, c_j])[:, :, None, :].expand(2, c_i.shape[0], n, c_i.shape[-1])
     sa = torch.cat([anchor_obs, anchor_act], -1).expand(2, *anchor_obs.shape[:2], -1)
     x = torch.cat([sa, c], -1)
     r = r_est(x).squeeze(-1)  # (2, P, n)
     s = s_est(x)  # the s + delta offset cancels in the difference
-    return ((r[0] - r[1]).abs() + (s[0] - s[1]).norm(dim=-1)).mean(-1)
+    ds = torch.linalg.vector_norm(s[0] - s[1], ord=STATE_NORMS[state_norm], dim=-1)
+    return ((r[0] - r[1]).abs() + ds).mean(-1)
 
 
-def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True):
+def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True,
+                               state_norm: str = "l2"):
     """L_Cm = mean over pairs of (d_Cm(c_i, c_j)^2 - ||c_i - c_j||^2)^2 (Eq. 9)."""
     c_i, c_j = c[i], c[j]
     if detach_target:
         with torch.no_grad():
-            d_cm = characteristic_metric(r_est, s_est, c_i.detach(), c_j.detach(), anchor_obs, anchor_act)
+            d_cm = characteristic_metric(r_est, s_est, c_i.detach(), c_j.detach(), anchor_obs, anchor_act,
+                                         state_norm)
     else:
-        d_cm = characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act)
+        d_cm = characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm)
     d2 = (c_i - c_j).pow(2).sum(-1)  # d^2 directly: no sqrt, smooth when c_i = c_j
     return ((d_cm ** 2 - d2) ** 2).mean()
 
@@ -177,11 +184,15 @@ class TCMRLConfig(DistanceMetricConfig):
     cm_pairs: int = 0  # context pairs per step for L_Cm; 0 = as many as contexts in the batch
     cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
     cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
+    cm_state_norm: str = "l2"  # d_Cm's state term: "l2" (SPEC §4) or "l1" (Eq. 7 names no norm)
 
     def check(self) -> None:
         super().check()
         if self.K < 2:
             raise ConfigError(f"config field 'K' must be >= 2, got {self.K}")
+        if self.cm_state_norm not in STATE_NORMS:
+            raise ConfigError(f"config field 'cm_state_norm' must be one of {sorted(STATE_NORMS)}, "
+                              f"got {self.cm_state_norm!r}")
 
 
 def _paper_ablations():
@@ -256,7 +267,7 @@ class TCMRL(ContextMethod):
             kt, it, jt = (torch.as_tensor(x, device=c.device) for x in (k, i, j))
             l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, it, jt,
                                               batch.rl["obs"][kt, :n], batch.rl["act"][kt, :n],
-                                              detach_target=not cfg.cm_grad)
+                                              detach_target=not cfg.cm_grad, state_norm=cfg.cm_state_norm)
             total = total + cfg.w_cm * l_cm
             logs["L_Cm"] = l_cm.detach()
             freq = np.bincount(case, minlength=3) / len(case)
