@@ -435,16 +435,13 @@ def test_report_says_which_backbone_each_run_used(tmp_path):
     assert _backbone_note(mixed) == "RL backbone: brac_sac for focal; td3bc for gentle."
 
 
-def test_report_says_which_precision_each_run_really_ran_at(tmp_path):
-    """A bf16 config on a CPU without bf16 units trains in float32 (run.json's starts say so): the report must not
-    call it a bf16 run."""
+def test_report_says_which_precision_each_run_really_ran_at():
+    """A bf16 config on a CPU without bf16 units trains in float32 (run.json's starts, read by ``load_runs``, say
+    so): the report must not call it a bf16 run."""
     from tcmrl.analysis.report import _precision_note
 
     def run(cfg_prec, *ran):
-        d = tmp_path / f"{cfg_prec}-{'-'.join(ran) or 'none'}"
-        d.mkdir()
-        (d / "run.json").write_text(json.dumps({"starts": [{"matmul_precision": p} for p in ran]}))
-        return {"path": str(d), "cfg": {"matmul_precision": cfg_prec}}
+        return {"cfg": {"matmul_precision": cfg_prec}, "info": {"starts": [{"matmul_precision": p} for p in ran]}}
 
     assert _precision_note(run("ieee", "ieee")) == ""
     assert _precision_note(run("bf16", "bf16")) == ", bf16 matmuls"

@@ -521,6 +521,7 @@ def test_a_test_time_variant_meta_tests_a_full_run_as_training_it_would(data_fil
     evaluate_run(full, eval_seeds=1)  # eval/ stays the full run's own meta-test
     runs = load_runs([full])
     assert [r["variant"] for r in runs] == ["full", "native"] and runs[1]["config"].adapt_episodes == 10
+    assert runs[0]["info"]["starts"][0]["matmul_precision"] == "ieee"  # run.json, read once per run
     md = open(report([full], str(tmp_path / "rep"), tsne=False)).read()
     assert "## Ablations of IDAQ" in md and "| point-robot | native | 1 |" in md and "eval-native` (idaq, native" in md
     t2 = md.split("## Table 2")[1].split("\n## ")[0]  # BASELINES.md §6: "also report idaq_native", in Table 2

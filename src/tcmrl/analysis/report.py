@@ -137,8 +137,11 @@ def load_runs(paths: list[str]) -> list[dict]:
         summ = {}
         if os.path.exists(os.path.join(p, "train_summary.json")):
             summ = read_json_object(os.path.join(p, "train_summary.json"), "train summary")
+        info_path = os.path.join(p, RUN_INFO)  # training's record of its starts and of the data's summary
+        info = read_json_object(info_path, "run info") if os.path.exists(info_path) else {}
         swept = swept_values(cfg)
-        runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "variant": cfg.variant,
+        runs.append({"path": p, "cfg": raw, "config": cfg, "res": res, "summary": summ, "info": info,
+                     "variant": cfg.variant,
                      "swept": {k: v for k, (v, _) in swept.items()},
                      "default_swept": all(d for _, d in swept.values())})
         runs += _test_time_variant_runs(runs[-1])
@@ -632,8 +635,7 @@ def _precision_note(run: dict) -> str:
     (run.json's starts record the precision each start really ran at) says it ran in exact float32."""
     if run["cfg"].get("matmul_precision", "ieee") == "ieee":
         return ""
-    info = os.path.join(run["path"], RUN_INFO)
-    starts = read_json_object(info, "run info").get("starts", []) if os.path.exists(info) else []
+    starts = run["info"].get("starts", [])
     ran = {s["matmul_precision"] for s in starts if "matmul_precision" in s}
     if ran == {"ieee"}:
         return ", bf16 configured, ran exact float32 (no bf16 units)"
@@ -661,8 +663,7 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
         d = r["cfg"]["data"]
         if d in seen:
             continue
-        info = os.path.join(r["path"], RUN_INFO)  # the summary training recorded: no dataset to read
-        summ = read_json_object(info, "run info").get("data", {}).get("summary") if os.path.exists(info) else None
+        summ = r["info"].get("data", {}).get("summary")  # the summary training recorded: no dataset to read
         if summ:
             family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
         elif os.path.exists(d):  # a run older than the summary
