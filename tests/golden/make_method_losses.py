@@ -1,6 +1,12 @@
-"""Write tests/golden/method_losses.json: the logs of three training steps of TCMRL and FOCAL (tiny config,
-point-robot quick data), made once with the code before the method-seam refactor (issue 11) and compared
-exactly by tests/test_methods.py::test_losses_bit_identical_to_before_the_seam. Rerun only on purpose."""
+"""Write tests/golden/method_losses-<CPU>.json: the logs of three training steps of TCMRL and FOCAL (tiny config,
+point-robot quick data), made with the code before the method-seam refactor (issue 11, commit eab5685) and
+compared exactly by tests/test_methods.py::test_losses_bit_identical_to_before_the_seam.
+
+<CPU> is ``torch.backends.cpu.get_cpu_capability()``: float32 kernels round differently on AVX-512 and AVX2
+(relative differences up to ~2e-3 after three steps), so bits are compared only against a file made on the same
+kind of CPU. A new kind: check out eab5685, copy this file's writer into it if needed, run it there
+(``PYTHONPATH=src python tests/golden/make_method_losses.py``) and add the file it writes. Rerun only on
+purpose."""
 
 import json
 import os
@@ -16,6 +22,10 @@ from tcmrl.train import Trainer
 CASES = [("tcmrl", False), ("tcmrl", True), ("focal", False), ("focal", True)]
 
 
+def golden_name(capability: str | None = None) -> str:
+    return f"method_losses-{capability or torch.backends.cpu.get_cpu_capability()}.json"
+
+
 def logs_of(data: str, method: str, brac: bool, run_dir: str) -> list[dict]:
     cfg = make_train_config("point-robot", method, preset="tiny", data=data, steps=3, brac=brac)
     tr = Trainer(cfg, run_dir)
@@ -29,7 +39,7 @@ if __name__ == "__main__":
         out = {f"{m}-brac{int(b)}": [{k: float(v).hex() for k, v in lg.items()}
                                      for lg in logs_of(data, m, b, os.path.join(tmp, f"{m}{b}"))]
                for m, b in CASES}
-    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "method_losses.json")
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), golden_name())
     with open(path + ".tmp", "w") as fh:
         json.dump(out, fh, indent=1, sort_keys=True)
     os.replace(path + ".tmp", path)

@@ -32,7 +32,7 @@ from tcmrl.methods.focal import DistanceMetricConfig, dm_loss
 from tcmrl.nets import mlp
 
 CASES = ("all_equal", "two_equal", "all_distinct")
-STATE_NORMS = {"l2": 2, "l1": 1}  # d_Cm's norm of the state estimates' difference (``cm_state_norm``)
+STATE_NORMS = ("l2", "l1")  # d_Cm's norm of the state estimates' difference (``cm_state_norm``)
 
 
 # -- L_r, L_s (Eq. 2) ----------------------------------------------------------------------------
@@ -103,7 +103,8 @@ def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_
     x = torch.cat([sa, c], -1)
     r = r_est(x).squeeze(-1)  # (2, P, n)
     s = s_est(x)  # the s + delta offset cancels in the difference
-    ds = torch.linalg.vector_norm(s[0] - s[1], ord=STATE_NORMS[state_norm], dim=-1)
+    ds = s[0] - s[1]
+    ds = ds.norm(dim=-1) if state_norm == "l2" else ds.abs().sum(-1)  # norm(): bit for bit as before the option
     return ((r[0] - r[1]).abs() + ds).mean(-1)
 
 
