@@ -19,7 +19,8 @@
 # copies its evaluated runs into evidence/ (scripts/archive_runs.sh) after each grid: commit evidence/.
 # Lane "queue FILE": grid names (or data:FAMILY), one job per line, taken first-come by every lane started on
 # the same FILE (one per core) until it is empty; edit FILE to reorder or add work while they run. A line of
-# several names is run in order by the lane that takes it (a dataset, then the grids that need it).
+# several names is run in order by the lane that takes it (a dataset, then the grids that need it); a line that
+# begins with cpu:AVX512 or cpu:AVX2 is run only on a machine of that kind (session 16: datasets differ by kind).
 # grids/queue-next.txt is the plan of what is left: cp grids/queue-next.txt logs/queue.txt, then start
 # SNAPSHOT=1 nohup bash scripts/run_evidence.sh queue logs/queue.txt & once per core.
 # `tcmrl sweep --plan grids/*.json` lists what every lane has left, with its estimated core-hours.
@@ -99,7 +100,18 @@ pop() {  # the queue's first entry, removed from it under a lock (so lanes shari
 }
 for g in $grids; do run_grid "$g"; done
 if [ -n "${queue:-}" ]; then  # edit the queue file at any time to reorder what the lanes take next
+  # A line may begin with cpu:KIND (torch's kernel class, AVX512 or AVX2): only a machine of that kind runs it, as
+  # its runs train on datasets that only that kind remakes bit for bit (docs/data.md); other machines drop it.
+  kind=$(.venv/bin/python -c "import torch; print(torch.backends.cpu.get_cpu_capability())")
   while line=$(pop) && [ -n "$line" ]; do
+    read -r first rest <<< "$line"
+    if [[ $first == cpu:* ]]; then
+      if [ "${first#cpu:}" != "$kind" ]; then
+        echo "== $(date -u +%FT%TZ) skipped on this $kind machine: $line" >> "$log"
+        continue
+      fi
+      line=$rest
+    fi
     for g in $line; do run_grid "$g"; done  # one line, one lane: "data:F grid-on-F" keeps the order
   done
 fi

@@ -208,6 +208,9 @@ def test_info_and_minari_export(tmp_path, quick_file):
     assert s["tasks"] == {"train": 80, "test": 20} and s["paper_table9_avg_return"] == 7.24
     assert set(s["avg_return_per_checkpoint"]) == {200, 300, 400}
     assert "paper Table 9: 7.24" in format_summary(s)
+    # the CPU kind that wrote it: a float32 collection's bits depend on it (docs/data.md)
+    assert s["written_on"]["capability"] == torch.backends.cpu.get_cpu_capability()
+    assert f"({s['written_on']['capability']} kernels)" in format_summary(s)
     pytest.importorskip("minari")
     before = os.environ.get("MINARI_DATASETS_PATH")
     ids = export_minari(load(quick_file), str(tmp_path / "m"), tasks=[4])
@@ -339,6 +342,21 @@ def test_merge_refuses_missing_shards_and_bad_shard_specs(tmp_path):
         collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, shard=(4, 4), **SHARDED)
     with pytest.raises(ConfigError, match="different config"):  # a shard of another config may not mix in
         collect("point-robot", "quick", out_dir=str(tmp_path), progress=False, shard=(0, 4), **{**SHARDED, "seed": 5})
+
+
+def test_a_chunk_being_collected_is_refused_to_a_second_collector(tmp_path):
+    """Two evidence lanes (or a shard started twice) that collect the same file: the second is refused at once,
+    one clear error, instead of racing the first one's part files; the chunks another process finished are
+    taken as they are."""
+    from tcmrl.files import RunLock
+
+    out = str(tmp_path)
+    collect("point-robot", "quick", out_dir=out, progress=False, shard=(1, 4), **SHARDED)  # chunk 1 done
+    parts = os.path.join(out, ".point-robot-quick.parts")
+    with RunLock(parts, "dataset chunk", name=".lock-chunk000"):  # as if another process collects chunk 0
+        with pytest.raises(ConfigError, match="another process is writing this dataset chunk"):
+            collect("point-robot", "quick", out_dir=out, progress=False, **SHARDED)
+    assert sorted(f for f in os.listdir(parts) if f.endswith(".h5")) == ["chunk001.h5"]  # nothing destroyed
 
 
 def test_ray_backend_on_a_local_instance_gives_the_same_dataset(tmp_path, unsharded):

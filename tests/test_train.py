@@ -409,7 +409,13 @@ def test_resume_refuses_a_dataset_with_other_content(data_file, tmp_path):
     with h5py.File(path, "a") as f:
         f.attrs["behaviour_note"] = "edited"
     before = open(os.path.join(run, "run.json")).read()
-    with pytest.raises(ConfigError, match="data.h5: not the dataset run .* started on"):
+    with pytest.raises(ConfigError, match="data.h5: not the dataset run .* started on") as e:
+        Trainer(cfg, run, resume=True)
+    assert "CPU" not in str(e.value)  # both written on this machine's kind: no hint about CPUs
+    here = torch.backends.cpu.get_cpu_capability()
+    with h5py.File(path, "a") as f:  # as if remade on another kind of CPU (meta is provenance, not content)
+        f.attrs["meta"] = json.dumps({**json.loads(f.attrs["meta"]), "cpu": {"model": "m", "capability": "OTHER"}})
+    with pytest.raises(ConfigError, match=f"collected on an {here} CPU, this one on an OTHER CPU"):
         Trainer(cfg, run, resume=True)
     assert open(os.path.join(run, "run.json")).read() == before
     shutil.copy(data_file, path)  # the same content again (as a bit-identical remake)
@@ -510,3 +516,31 @@ def test_evidence_scripts_refuse_an_unwritable_destination(script, tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "cannot write to" in out.stderr and str(blocker) in out.stderr
     assert blocker.read_text() == "x"
+
+
+def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path):
+    """scripts/run_evidence.sh's queue: lines are taken in order, one job a line; a line that begins with
+    cpu:KIND runs only where torch's kernel class is KIND (datasets, and so runs, differ between kinds), and
+    is dropped elsewhere. Grids that do not exist fail fast, so the log shows what each line started."""
+    import shutil
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    repo = tmp_path / "repo"
+    (repo / "scripts").mkdir(parents=True)
+    (repo / "grids").mkdir()
+    for f in ("run_evidence.sh", "archive_runs.sh"):
+        shutil.copy(os.path.join(root, "scripts", f), repo / "scripts" / f)
+    os.symlink(os.path.join(root, ".venv"), repo / ".venv")
+    here = torch.backends.cpu.get_cpu_capability()
+    queue = tmp_path / "queue.txt"
+    queue.write_text(f"# a comment\ncpu:NOT-{here} grid-a\ncpu:{here} grid-b grid-c\n\ngrid-d\n")
+    subprocess.run(["bash", str(repo / "scripts" / "run_evidence.sh"), "queue", str(queue)], check=True,
+                   capture_output=True, timeout=300)
+    (log,) = (repo / "logs").glob("evidence-queue-*.log")
+    text = log.read_text()
+    started = [ln.split()[2] for ln in text.splitlines() if ln.startswith("== 20") and "skipped" not in ln]
+    assert started == ["grid-b", "grid-c", "grid-d"], text
+    assert f"skipped on this {here} machine: cpu:NOT-{here} grid-a" in text
+    assert "== sweep grid-b failed" in text  # no such grid: the lane goes on to the next
+    assert queue.read_text() == "# a comment\n\n"  # every job taken, the comment left

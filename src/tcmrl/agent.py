@@ -150,10 +150,27 @@ def check_same_data(run_dir: str, data_path: str | None) -> None:
     passes when collection reproduces it bit for bit (its fingerprint is over the arrays' checksums)."""
     from tcmrl.data.storage import has_fingerprint
 
-    want = recorded_data(run_dir).get("fingerprint")
+    rec = recorded_data(run_dir)
+    want = rec.get("fingerprint")
     if want and data_path and not has_fingerprint(data_path, want):
         raise ConfigError(f"{data_path}: not the dataset run {run_dir} started on (fingerprint differs from "
-                          f"{os.path.join(run_dir, RUN_INFO)}); resume on that file or start a new run")
+                          f"{os.path.join(run_dir, RUN_INFO)}){_cpu_hint(rec, data_path)}; resume on that file or "
+                          f"start a new run")
+
+
+def _cpu_hint(rec: dict, data_path: str) -> str:
+    """Why a remade dataset can differ: the kinds of CPU that collected the run's file and this one, if known."""
+    from tcmrl.data.storage import read_meta
+
+    was = (rec.get("summary") or {}).get("written_on", {}).get("capability")
+    now = (read_meta(data_path).get("cpu") or {}).get("capability")
+    if was and now and was != now:
+        return (f"; the run's dataset was collected on an {was} CPU, this one on an {now} CPU, and float32 "
+                f"collection reproduces only within one kind (docs/data.md)")
+    if not was:  # runs started before session 16 did not record it
+        return (f"; if it was remade on another kind of CPU than the run's dataset (this one: {now or 'unknown'}), "
+                f"its content differs: float32 collection reproduces only within one kind (docs/data.md)")
+    return ""
 
 
 def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) -> str:

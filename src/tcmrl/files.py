@@ -65,8 +65,8 @@ class RunLock:
     """An exclusive lock on a directory (``.lock``, fcntl.flock): a second process writing the same run or
     chunk is refused at once instead of racing it; the OS releases the lock when the holder dies."""
 
-    def __init__(self, directory: str, what: str = "run directory"):
-        self.path, self.what, self.fh = os.path.join(directory, ".lock"), what, None
+    def __init__(self, directory: str, what: str = "run directory", name: str = ".lock"):
+        self.path, self.what, self.fh = os.path.join(directory, name), what, None
 
     def __enter__(self):
         import fcntl

@@ -32,10 +32,25 @@ def git_commit(path: str) -> str | None:
         return None
 
 
+def cpu_kind() -> dict:
+    """The CPU's model name and torch's float32 kernel class ("AVX512", "AVX2", ...). Results of float32
+    training, and so the MuJoCo datasets (their behaviour agents train in float32), reproduce bit for bit only
+    within one class: an AVX2 machine remakes another dataset than an AVX-512 one (docs/data.md)."""
+    import torch
+
+    model = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"model": model, "capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def provenance() -> dict:
     import tcmrl
 
     return {"time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "command": sys.argv,
             "versions": {m: _version(m) for m in (tcmrl.__name__, "torch", "gymnasium", "mujoco", "numpy", "h5py")},
             "python": platform.python_version(), "host": platform.node(), "platform": platform.platform(),
-            "git_commit": git_commit(tcmrl.__file__)}
+            "cpu": cpu_kind(), "git_commit": git_commit(tcmrl.__file__)}

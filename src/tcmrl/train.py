@@ -225,7 +225,8 @@ class Trainer:
             write_json(os.path.join(run_dir, SPLIT), split)
             if ds.path:
                 write_run_info(run_dir, ds.path, resumed=resume, summary={
-                    "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean())},
+                    "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean()),
+                    **({"written_on": ds.meta["cpu"]} if ds.meta.get("cpu") else {})},
                     start={"matmul_precision": self.matmul_precision_effective})
         except BaseException:
             self.release()

@@ -33,8 +33,9 @@ from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
 from tcmrl.envs import get_family
 from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
-from tcmrl.files import atomic_open, atomic_path, ensure_dir
+from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir
 from tcmrl.progress import progress_bar
+from tcmrl.provenance import cpu_kind
 from tcmrl.rollout import run_episodes, vector_step
 
 POINT_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind")
@@ -351,18 +352,23 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     bar = progress_bar(total=len(todo) and sum(len(c.task_ids) for c in todo) * cfg.total_steps, unit="env step",
                        desc=f"collect {family}/{cfg.profile}", disable=not progress)
     for c in todo:
-        bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
-        col = Collector(cfg, fam, c, task_features(fam), bar)
-        if col.step:
-            bar.update(col.step * len(c.task_ids))
-        col.run()
-        del col  # the learner and its replay buffer before the chunk's parts are joined
-        rollouts = c.rollout_paths()
-        _join_parts(c.part_path, rollouts, _fields(fam.has_dense_reward))
-        for p in rollouts:
-            os.remove(p)
-        if os.path.exists(c.state_path):
-            os.remove(c.state_path)
+        # one writer per chunk: a second collection of the same file (two evidence lanes, a shard started twice)
+        # is refused at once, not left to race this one's part files
+        with RunLock(parts_dir, "dataset chunk", name=f".lock-chunk{c.index:03d}"):
+            if os.path.exists(c.part_path):  # finished by another process since ``todo`` was listed
+                continue
+            bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
+            col = Collector(cfg, fam, c, task_features(fam), bar)
+            if col.step:
+                bar.update(col.step * len(c.task_ids))
+            col.run()
+            del col  # the learner and its replay buffer before the chunk's parts are joined
+            rollouts = c.rollout_paths()
+            _join_parts(c.part_path, rollouts, _fields(fam.has_dense_reward))
+            for p in rollouts:
+                os.remove(p)
+            if os.path.exists(c.state_path):
+                os.remove(c.state_path)
     bar.close()
     if shard is not None or not merge:
         return None
@@ -421,7 +427,7 @@ def _merge(family, cfg, fam, chunks, parts_dir, path, wall_s) -> str:
         task_params=fam.all_task_params(), is_test=np.isin(np.arange(fam.n_tasks), fam.test_tasks),
         trajectories={f: np.zeros(0) for f in _fields(has_dense)}, config=dataclasses.asdict(cfg),
         split=fam.split_dict(), seeds={"family_seed": cfg.family_seed, "seed": cfg.seed},
-        meta={"wall_time_s_last_session": round(wall_s, 1), "torch": torch.__version__})
+        meta={"wall_time_s_last_session": round(wall_s, 1), "torch": torch.__version__, "cpu": cpu_kind()})
     storage.save_streamed(header, [c.part_path for c in chunks], path)
     for c in chunks:
         os.remove(c.part_path)

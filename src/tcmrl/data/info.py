@@ -31,6 +31,7 @@ def summary(ds: Dataset) -> dict:
         "profile_note": ds.config.get("note", ""),
         "package_version": ds.meta.get("package_version"), "created": ds.meta.get("created"),
         "wall_time_s": ds.meta.get("wall_time_s_last_session"),
+        "written_on": ds.meta.get("cpu"),  # its kind decides the bits of a float32 collection (docs/data.md)
     }
     if ds.has_dense_rewards:
         out["avg_dense_return"] = float(tr["dense_rewards"].sum(1).mean())
@@ -52,6 +53,9 @@ def format_summary(s: dict) -> str:
         f"{k}: {v:.2f}" for k, v in s["avg_return_per_checkpoint"].items()))
     if s.get("wall_time_s") is not None:
         lines.append(f"  generation wall time (last session): {s['wall_time_s']} s")
+    if s.get("written_on"):
+        cpu = s["written_on"]
+        lines.append(f"  written on: {cpu['model']} ({cpu['capability']} kernels)")
     return "\n".join(lines)
 
 

@@ -215,6 +215,17 @@ def has_fingerprint(path: str, want: str) -> bool:
     return fingerprint(path) == want or fingerprint(path, legacy=True) == want  # the legacy one only if needed
 
 
+def read_meta(path: str) -> dict:
+    """A dataset file's provenance record (its ``meta`` attribute: torch version, collection wall time, the
+    collecting CPU), without reading any array; {} where the file or the record cannot be read."""
+    try:
+        with h5py.File(path, "r") as f:
+            meta = json.loads(f.attrs.get("meta", "{}"))
+    except (OSError, ValueError, TypeError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
 def read_split(path: str) -> dict:
     """The task split recorded in a dataset file (its ``split`` attribute), without reading any array."""
     try:
