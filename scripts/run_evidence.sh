@@ -82,8 +82,13 @@ run_grid() {  # one grid (or "data:FAMILY": make that dataset), then archive the
   case $1 in
     data:*) FAMILIES="${1#data:}" bash scripts/make_datasets.sh >> "$log" 2>&1; return ;;
   esac
-  .venv/bin/tcmrl sweep "grids/$1.json" --workers 1 >> "$log" 2>&1 || echo "== sweep $1 failed" >> "$log"
-  out=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['out'])" "grids/$1.json" 2>/dev/null) || return 0
+  local grid="grids/$1.json"
+  if [ ! -f "$grid" ] && [ -f "$root/$grid" ]; then  # a grid added to the queue after this lane's snapshot
+    grid="$root/$grid"
+    echo "== $1: the checkout's grid file (newer than this lane's code)" >> "$log"
+  fi
+  .venv/bin/tcmrl sweep "$grid" --workers 1 >> "$log" 2>&1 || echo "== sweep $1 failed" >> "$log"
+  out=$(.venv/bin/python -c "import json,sys; print(json.load(open(sys.argv[1]))['out'])" "$grid" 2>/dev/null) || return 0
   bash "$root/scripts/archive_runs.sh" "$out" "$root/evidence" >> "$log" 2>&1
 }
 pop() {  # the queue's first entry, removed from it under a lock (so lanes sharing a queue never take the same)

@@ -544,3 +544,19 @@ def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path
     assert f"skipped on this {here} machine: cpu:NOT-{here} grid-a" in text
     assert "== sweep grid-b failed" in text  # no such grid: the lane goes on to the next
     assert queue.read_text() == "# a comment\n\n"  # every job taken, the comment left
+    # SNAPSHOT=1 runs the lane's code from a worktree of HEAD; a grid added to the checkout after that commit
+    # is still found (read from the checkout), not refused as missing
+    git = lambda *a: subprocess.run(["git", "-C", str(repo), *a], check=True, capture_output=True)  # noqa: E731
+    git("init", "-q")
+    git("add", "scripts")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "lane code")
+    (repo / "grids" / "late.json").write_text(json.dumps({
+        "out": "runs/x", "families": ["point-robot"], "methods": ["tcmrl"], "seeds": [0], "steps": 10,
+        "data": {"point-robot": "datasets/none.h5"}}))
+    queue.write_text("late\n")
+    log.unlink()
+    subprocess.run(["bash", str(repo / "scripts" / "run_evidence.sh"), "queue", str(queue)], check=True,
+                   capture_output=True, timeout=300, env={**os.environ, "SNAPSHOT": "1"})
+    (log,) = (repo / "logs").glob("evidence-queue-*.log")
+    text = log.read_text()
+    assert "late: the checkout's grid file" in text and "cannot read the grid file" not in text, text
