@@ -570,6 +570,29 @@ def test_archived_runs_report_without_checkpoints_or_dataset(tiny_sweep, tmp_pat
     assert t9 and t9[0] in text
 
 
+def test_table9_has_a_row_per_dataset_content_and_says_when_one_name_has_two():
+    """Runs whose dataset file has one name but two contents (a collection remade on another kind of CPU) get a
+    row each, named by content and CPU, and a note; runs on one content share a row and are counted."""
+    from tcmrl.analysis.report import ReportContext, table9_datasets_section
+
+    def run(fp, avg, cpu=None):
+        summ = {"family": "cheetah-vel", "profile": "fast", "avg_return": avg,
+                **({"written_on": {"model": "m", "capability": cpu}} if cpu else {})}
+        data = {"fingerprint": fp, "summary": summ}
+        return {"cfg": {"data": "datasets/cheetah-vel-fast.h5"}, "info": {"data": data}}
+
+    one = table9_datasets_section(ReportContext(runs=[run("aa" * 32, -151.69), run("aa" * 32, -151.69)], main={},
+                                                out_dir=""))
+    assert "| cheetah-vel | cheetah-vel-fast.h5 (fast) | -151.69 | -138.29 | 2 |" in one
+    assert not any("two contents" in ln for ln in one)
+    two = table9_datasets_section(ReportContext(runs=[run("aa" * 32, -151.69), run("bb" * 32, -149.02, "AVX2")],
+                                                main={}, out_dir=""))
+    assert "| cheetah-vel | cheetah-vel-fast.h5 (fast, content aaaaaaaa) | -151.69 | -138.29 | 1 |" in two
+    assert ("| cheetah-vel | cheetah-vel-fast.h5 (fast, content bbbbbbbb written on AVX2) | -149.02 | -138.29 | 1 |"
+            in two)
+    assert any("two contents" in ln for ln in two)
+
+
 def test_table1_beside_the_paper_orders_every_measured_method():
     from tcmrl.analysis.report import table1_against_paper
     from tcmrl.paper import TABLE1_HIGHER_BETTER, TABLE1_KEYS, table1_context_metrics

@@ -16,7 +16,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 
 import numpy as np
@@ -651,19 +651,19 @@ def _threads_cell(rs: list[dict]) -> str:
 
 
 def table9_datasets_section(ctx: ReportContext) -> list[str]:
-    """Table 9: the average return of the datasets the runs used."""
-    runs, md = ctx.runs, []
-    md += ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper |",
-           "|---|---|---|---|"]
+    """Table 9: the average return of the datasets the runs used, one row per dataset content (run.json's
+    fingerprint). One file name with two contents means the runs used two collections of one profile (remade on
+    different kinds of CPU, docs/data.md): the table says so, since runs compare only on one content."""
     from tcmrl.data import load
 
-    seen = set()
-    t9 = table9_dataset_returns()
-    for r in runs:
-        d = r["cfg"]["data"]
-        if d in seen:
+    rows: dict = {}
+    for r in ctx.runs:
+        d, rec = r["cfg"]["data"], r["info"].get("data", {})
+        key = rec.get("fingerprint") or d
+        if key in rows:
+            rows[key]["n"] += 1
             continue
-        summ = r["info"].get("data", {}).get("summary")  # the summary training recorded: no dataset to read
+        summ = rec.get("summary")  # the summary training recorded: no dataset to read
         if summ:
             family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
         elif os.path.exists(d):  # a run older than the summary
@@ -671,9 +671,22 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
             family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
         else:
             continue
-        seen.add(d)
-        md.append(f"| {family} | {os.path.basename(d)} ({profile}) | {avg:.2f} | "
-                  f"{t9.get(paper_family(family), 'n/a')} |")
+        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile, avg=avg, n=1,
+                         fp=rec.get("fingerprint"), cpu=((summ or {}).get("written_on") or {}).get("capability"))
+    names = Counter(v["name"] for v in rows.values())
+    t9 = table9_dataset_returns()
+    md = ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper | runs |",
+          "|---|---|---|---|---|"]
+    for v in rows.values():
+        tag = ""
+        if names[v["name"]] > 1:  # the same name, other content: say which collection
+            tag = f", content {v['fp'][:8] if v['fp'] else 'unrecorded'}"
+            tag += f" written on {v['cpu']}" if v["cpu"] else ""
+        md.append(f"| {v['family']} | {v['name']} ({v['profile']}{tag}) | {v['avg']:.2f} | "
+                  f"{t9.get(paper_family(v['family']), 'n/a')} | {v['n']} |")
+    if any(n > 1 for n in names.values()):
+        md += ["", "A dataset name with two contents: those runs trained on different collections of one profile "
+               "(remade on another kind of CPU; docs/data.md), so compare runs within one content."]
     return md
 
 
