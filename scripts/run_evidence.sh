@@ -80,7 +80,9 @@ fi
 run_grid() {  # one grid (or "data:FAMILY": make that dataset), then archive the grid's evaluated runs
   echo "== $(date -u +%FT%TZ) ${1/#data:/datasets } " >> "$log"
   case $1 in
-    data:*) FAMILIES="${1#data:}" bash scripts/make_datasets.sh >> "$log" 2>&1; return ;;
+    data:*)  # a failed collection (e.g. refused: another lane is making that file) ends the line's job, not the lane
+      FAMILIES="${1#data:}" bash scripts/make_datasets.sh >> "$log" 2>&1 || echo "== datasets ${1#data:} failed" >> "$log"
+      return ;;
   esac
   local grid="grids/$1.json"
   if [ ! -f "$grid" ] && [ -f "$root/$grid" ]; then  # a grid added to the queue after this lane's snapshot

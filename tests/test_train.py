@@ -521,7 +521,8 @@ def test_evidence_scripts_refuse_an_unwritable_destination(script, tmp_path):
 def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path):
     """scripts/run_evidence.sh's queue: lines are taken in order, one job a line; a line that begins with
     cpu:KIND runs only where torch's kernel class is KIND (datasets, and so runs, differ between kinds), and
-    is dropped elsewhere. Grids that do not exist fail fast, so the log shows what each line started."""
+    is dropped elsewhere. Grids that do not exist (and a family that does not) fail fast, so the log shows what
+    each line started."""
     import shutil
     import subprocess
 
@@ -534,13 +535,14 @@ def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path
     os.symlink(os.path.join(root, ".venv"), repo / ".venv")
     here = torch.backends.cpu.get_cpu_capability()
     queue = tmp_path / "queue.txt"
-    queue.write_text(f"# a comment\ncpu:NOT-{here} grid-a\ncpu:{here} grid-b grid-c\n\ngrid-d\n")
+    queue.write_text(f"# a comment\ncpu:NOT-{here} grid-a\ncpu:{here} grid-b grid-c\n\ndata:no-such-family\ngrid-d\n")
     subprocess.run(["bash", str(repo / "scripts" / "run_evidence.sh"), "queue", str(queue)], check=True,
                    capture_output=True, timeout=300)
     (log,) = (repo / "logs").glob("evidence-queue-*.log")
     text = log.read_text()
     started = [ln.split()[2] for ln in text.splitlines() if ln.startswith("== 20") and "skipped" not in ln]
-    assert started == ["grid-b", "grid-c", "grid-d"], text
+    assert started == ["grid-b", "grid-c", "datasets", "grid-d"], text
+    assert "== datasets no-such-family failed" in text  # a failed collection ends its line, not the lane
     assert f"skipped on this {here} machine: cpu:NOT-{here} grid-a" in text
     assert "== sweep grid-b failed" in text  # no such grid: the lane goes on to the next
     assert queue.read_text() == "# a comment\n\n"  # every job taken, the comment left
