@@ -60,7 +60,8 @@ case "$lane" in
   Z) grids="sparse-v2 point-robot-v2-s1 point-robot-v2-s2" ;;
   8a) grids="point-robot-ertrl-s1 point-robot-csro-s0" ;;
   8b) grids="point-robot-unicorn-s1 point-robot-unicorn-s2 point-robot-csro-s1" ;;
-  queue) queue=$(realpath "${2:?usage: run_evidence.sh queue FILE}"); grids="" ;;
+  queue) [ -f "${2:-}" ] || { echo "run_evidence.sh: queue FILE: no such file '${2:-}'" >&2; exit 2; }
+         queue=$(realpath "$2"); grids="" ;;
   *) echo "lane must be one of A-K, Q-Z, 8a, 8b, queue FILE" >&2; exit 2 ;;
 esac
 root=$PWD
