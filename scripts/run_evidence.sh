@@ -27,7 +27,8 @@
 # SNAPSHOT=1 runs the lane from a git worktree of HEAD (committed files only; datasets, runs, logs and .venv
 # linked back), so that
 # editing the checkout while it runs cannot change the code under it (a lane that imports a module lazily
-# after an edit can crash, as one did in session 5).
+# after an edit can crash, as one did in session 5). Bash reads this script as it runs it: change it by writing a
+# new file and renaming it over this one (as git checkout does), never in place, while a lane runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -70,6 +71,12 @@ if [ "${SNAPSHOT:-0}" = 1 ]; then
   git worktree add -f --detach "$snap" HEAD -q
   mkdir -p datasets runs logs  # a link to a missing folder would refuse every write through it
   for p in datasets runs logs .venv; do ln -sfn "$root/$p" "$snap/$p"; done
+  drop_snapshot() {  # the links first (rm of a link never follows it), then the worktree and its temp folder
+    for p in datasets runs logs .venv; do rm -f "$snap/$p"; done
+    git -C "$root" worktree remove --force "$snap" 2>/dev/null || true
+    rmdir "$(dirname "$snap")" 2>/dev/null || true
+  }
+  trap drop_snapshot EXIT
   cd "$snap"
   export PYTHONPATH="$snap/src"
 fi

@@ -358,9 +358,15 @@ def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path,
     sums = [json.load(open(p)) for p in sorted(root.rglob("train_summary.json"))]
     rate = np.mean([s["train_time_s"] / s["step"] for s in sums])  # the siblings' mean rate
     assert sums and rows[seed[4]]["hours_left"] == pytest.approx(8 * rate / 3600)
+    assert rows[seed[3]]["note"] == f"Traceback: boom (see {seed[3]}/error.log)"  # the error's last line
     text = capsys.readouterr().out
     assert "0/5 done; 5 to run" in text and f"{seed[1]}  partial" in text
     assert {p: os.path.getmtime(p) for p in map(str, root.rglob("*"))} == before
+    with open(os.path.join(seed[1], "error.log"), "w") as fh:  # a resume refused on a remade dataset
+        fh.write("Traceback ...\ntcmrl.errors.ConfigError: d.h5: not the dataset run r started on (fingerprint ...)\n")
+    row = next(r for r in plan([load_grid(str(tmp_path / "g.json"))]) if r["run"] == seed[1])
+    assert (row["state"], row["step"]) == ("other data", 4) and "dataset differs" in row["note"]
+    os.remove(os.path.join(seed[1], "error.log"))
     missing = dict(grid, data={"point-robot": str(tmp_path / "nowhere.h5")}, seeds=[4], variants=["full"])
     assert plan([missing])[0]["note"] == f"dataset {tmp_path / 'nowhere.h5'} not made yet"
     # the evaluated runs of the tiny sweep show as done; several grids may be listed together

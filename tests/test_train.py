@@ -562,3 +562,6 @@ def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path
     (log,) = (repo / "logs").glob("evidence-queue-*.log")
     text = log.read_text()
     assert "late: the checkout's grid file" in text and "cannot read the grid file" not in text, text
+    # the lane's worktree is gone when it ends (the linked datasets/runs/logs are not touched through it)
+    trees = subprocess.run(["git", "-C", str(repo), "worktree", "list"], capture_output=True, text=True).stdout
+    assert trees.count("\n") == 1 and (repo / "logs").is_dir() and log.exists(), trees

@@ -162,9 +162,10 @@ def trial_state(t: dict) -> dict:
     """Where one trial stands, from its files alone (nothing is written, no lock is taken):
     ``done`` (evaluated at its steps), ``running`` (another process holds its run lock), ``to evaluate``
     (trained, not meta-tested), ``pretraining`` / ``partial`` (a checkpoint to resume from), ``failed``
-    (``error.log`` newer than the checkpoint), ``not started``. ``hours_left``: the remaining RL steps at
-    this run's own mean rate (its checkpoint's training time), else at its finished sibling seeds' rate;
-    pretraining time left is not estimated."""
+    (``error.log`` newer than the checkpoint; ``other data`` if it says the resume was refused on a remade
+    dataset), ``not started``. ``hours_left``: the remaining RL steps at this run's own mean rate (its
+    checkpoint's training time), else at its finished sibling seeds' rate; pretraining time left is not
+    estimated."""
     from tcmrl.files import RunLock
     from tcmrl.train import evaluated_at
 
@@ -193,7 +194,7 @@ def trial_state(t: dict) -> dict:
     if os.path.exists(err) and out["state"] != "to evaluate":
         ck_time = os.path.getmtime(os.path.join(run, "checkpoint.pt")) if ck else 0.0
         if os.path.getmtime(err) > ck_time:
-            out.update(state="failed", note=f"see {err}")
+            out.update(_failure(err))
     if RunLock.held(run):
         logged = _last_step(os.path.join(run, "metrics.jsonl"))
         note = f"last checkpoint at step {ck['step']}" if ck else "no checkpoint yet"
@@ -205,6 +206,18 @@ def trial_state(t: dict) -> dict:
     if out["state"] == "not started" and t["data"] and not os.path.exists(t["data"]):
         out["note"] = f"dataset {t['data']} not made yet"
     return out
+
+
+def _failure(err: str) -> dict:
+    """A failed trial's state and note from its ``error.log``: the error's last line, so that ``--plan`` tells a
+    crash from a refusal. A resume refused because the dataset file now holds other content (remade on another
+    kind of CPU, docs/data.md) is ``other data``: that run waits for its own file and is not to be rerun."""
+    with open(err, errors="replace") as fh:
+        lines = [ln.strip() for ln in fh if ln.strip()]
+    last = lines[-1] if lines else ""
+    if "not the dataset run" in last:
+        return {"state": "other data", "note": f"the dataset differs from the run's (see {err})"}
+    return {"state": "failed", "note": f"{last[:120]} (see {err})" if last else f"see {err}"}
 
 
 def _default_steps(t: dict) -> int:
