@@ -597,6 +597,12 @@ def test_table9_has_a_row_per_dataset_content_and_says_when_one_name_has_two():
     assert ("| cheetah-vel | cheetah-vel-fast.h5 (fast, content bbbbbbbb written on AVX2) | -149.02 | -138.29 | 1 |"
             in two)
     assert any("two contents" in ln for ln in two)
+    part = run("aa" * 32, -80.5)  # the same content, trained on a checkpoint range of it: a row of its own
+    part["cfg"]["data_first_checkpoint"] = 12000
+    ranged = table9_datasets_section(ReportContext(runs=[run("aa" * 32, -151.69), part], main={}, out_dir=""))
+    assert "| cheetah-vel | cheetah-vel-fast.h5 (fast, checkpoints 12000..last) | -80.50 | -138.29 | 1 |" in ranged
+    assert "| cheetah-vel | cheetah-vel-fast.h5 (fast) | -151.69 | -138.29 | 1 |" in ranged
+    assert not any("two contents" in ln for ln in ranged)
 
 
 def test_table1_beside_the_paper_orders_every_measured_method():

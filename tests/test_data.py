@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from tcmrl.config import make_train_config
 from tcmrl.data import TaskData, collect, load, make_config, save
 from tcmrl.data.storage import Dataset, fingerprint
 from tcmrl.envs import get_family
@@ -265,6 +266,28 @@ def test_sampler_shapes_and_validity(quick_file):
     whole = data.sample_windows(rows, 2, None, g)
     assert whole["obs"].shape == (4, 2, 20, 2)
     assert torch.all(whole["obs"][:, :, 0] == 0)  # whole trajectories start at the origin
+
+
+def test_a_checkpoint_range_keeps_exactly_those_trajectories(quick_file):
+    ds = load(quick_file)
+    ck, tid = ds.trajectories["checkpoint_id"], ds.trajectories["task_id"]
+    assert set(np.unique(ck).tolist()) == {200, 300, 400}
+    assert ds.with_checkpoints() is ds
+    for first, last in [(300, 0), (0, 300), (300, 300), (250, 400)]:
+        sub = ds.with_checkpoints(first, last)
+        rows = [n for n in range(ds.n_trajectories) if ck[n] >= first and (not last or ck[n] <= last)]  # slow loop
+        assert 0 < len(rows) < ds.n_trajectories
+        for k, v in ds.trajectories.items():
+            np.testing.assert_array_equal(sub.trajectories[k], v[rows])
+        data = TaskData.from_dataset(sub, "train")
+        assert data.counts.tolist() == [sum(int(tid[n] == t) for n in rows) for t in data.task_ids]
+    assert ds.n_trajectories == len(ck)  # the original is untouched
+    with pytest.raises(ConfigError, match=r"'data_first_checkpoint' = 500.* leave 100 of 100 tasks.*200, 300, 400"):
+        ds.with_checkpoints(500)
+    with pytest.raises(ConfigError, match="'data_last_checkpoint' = 300 is below 'data_first_checkpoint' = 400"):
+        make_train_config("point-robot", data_first_checkpoint=400, data_last_checkpoint=300)
+    with pytest.raises(ConfigError, match="must be >= 0"):
+        make_train_config("point-robot", data_first_checkpoint=-1)
 
 
 def test_windows_mask_short_trajectories(tmp_path):

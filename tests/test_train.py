@@ -394,6 +394,30 @@ def test_weights_and_biases_without_the_package_is_one_clear_error(data_file, tm
                 str(tmp_path / "r")).fit(progress=False)
 
 
+def test_a_run_on_a_checkpoint_range_trains_and_meta_tests_on_that_range_only(data_file, tmp_path):
+    """``data_first_checkpoint``: the trainer's tasks hold only those checkpoints' trajectories, run.json's data
+    summary has their average, and the meta-test's offline contexts come from the same range."""
+    from tcmrl.data import load
+    from tcmrl.evaluation import evaluate_run
+
+    ds = load(data_file)
+    ck = ds.trajectories["checkpoint_id"]
+    first = int(np.unique(ck)[-2])  # the last two checkpoints
+    tr = Trainer(_cfg(data_file, steps=10, data_first_checkpoint=first), str(tmp_path / "r"))
+    keep = ck >= first
+    assert tr.data.counts.tolist() == [int(np.sum(keep & (ds.trajectories["task_id"] == t)))
+                                       for t in tr.data.task_ids]
+    tr.fit(progress=False)
+    summ = json.load(open(tmp_path / "r" / "run.json"))["data"]["summary"]
+    assert summ["checkpoints"] == [first, 0]
+    assert summ["avg_return"] == pytest.approx(float(ds.returns()[keep].mean()))
+    res = evaluate_run(str(tmp_path / "r"), splits=("test",), offline=True, eval_seeds=1)
+    assert np.isfinite(res["ood"]["offline_context_return"])
+    with pytest.raises(ConfigError, match="leave .* tasks without trajectories"):
+        Trainer(_cfg(data_file, data_first_checkpoint=int(ck.max()) + 1), str(tmp_path / "bad"))
+    assert not os.path.exists(tmp_path / "bad" / "config.json")
+
+
 def test_resume_refuses_a_dataset_with_other_content(data_file, tmp_path):
     """A run resumes on a remade dataset only when collection reproduced it (test_data's ``_same_content``: a
     remade file has the same fingerprint, its wall time being provenance, not content); a file at the run's data

@@ -35,6 +35,11 @@ class TrainConfig:
     method: str = DEFAULT_METHOD  # registered name (tcmrl.methods.METHODS)
     variant: str = "full"  # one of the method's named variants (TCMRL: Table 3's ablations)
     data: str = ""  # dataset file (tcmrl collect)
+    # train on the trajectories of behaviour checkpoints first..last only (their env step, the file's
+    # checkpoint_id; 0 = no bound): e.g. 12000 drops the `fast` cheetah file's 3k-9k checkpoints, whose
+    # trajectories are 62-100% flipped or stalled (docs/data.md). Meta-testing reads the run's data the same way
+    data_first_checkpoint: int = 0
+    data_last_checkpoint: int = 0
     seed: int = 0
     steps: int = 50_000  # gradient steps (paper: 50k point robot, 40k cheetah, 100k most, 200k ant)
     preset: str = ""  # name in PRESETS applied before overrides ("" = none)
@@ -350,6 +355,11 @@ def check(cfg: TrainConfig) -> None:
               "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden"):
         if getattr(cfg, k) < 0:
             raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
+    if cfg.data_first_checkpoint < 0 or cfg.data_last_checkpoint < 0:
+        raise ConfigError("config fields 'data_first_checkpoint' and 'data_last_checkpoint' must be >= 0")
+    if cfg.data_last_checkpoint and cfg.data_last_checkpoint < cfg.data_first_checkpoint:
+        raise ConfigError(f"config field 'data_last_checkpoint' = {cfg.data_last_checkpoint} is below "
+                          f"'data_first_checkpoint' = {cfg.data_first_checkpoint}")
     if cfg.explore_steps < -1:
         raise ConfigError(f"config field 'explore_steps' must be >= -1 (-1: one horizon), got {cfg.explore_steps}")
     for k in ("lr", "dual_lr"):

@@ -220,7 +220,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     if variant is not None:  # a 'full' run meta-tested as a test-time variant: results in eval-<variant>/
         results["test_time_variant"] = variant
     arrays: dict[str, np.ndarray] = {}
-    ds = load(resolve_data(run_dir, cfg, data), family=cfg.family)
+    ds = load(resolve_data(run_dir, cfg, data), family=cfg.family).with_checkpoints(cfg.data_first_checkpoint,
+                                                                                  cfg.data_last_checkpoint)
     all_data = TaskData.from_dataset(ds, "all")
     with matmul_precision(precision):
         train_ctx = strategy_train_contexts(agent, ds, seed)

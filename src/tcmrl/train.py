@@ -164,8 +164,8 @@ class Trainer:
 
             warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units (AMX or "
                           "AVX512-BF16), so its matmuls run in exact float32", stacklevel=2)
-        self.dataset = dataset if dataset is not None else load(cfg.data, family=cfg.family)
-        ds = self.dataset
+        ds = dataset if dataset is not None else load(cfg.data, family=cfg.family)
+        self.dataset = ds = ds.with_checkpoints(cfg.data_first_checkpoint, cfg.data_last_checkpoint)
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
         if self.family.test_tasks != ds.split.get("test_tasks"):
             raise ConfigError(f"{cfg.data}: the dataset's test split differs from family '{cfg.family}' "
@@ -226,6 +226,8 @@ class Trainer:
             if ds.path:
                 write_run_info(run_dir, ds.path, resumed=resume, summary={
                     "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean()),
+                    **({"checkpoints": [cfg.data_first_checkpoint, cfg.data_last_checkpoint]}
+                       if cfg.data_first_checkpoint or cfg.data_last_checkpoint else {}),
                     **({"written_on": ds.meta["cpu"]} if ds.meta.get("cpu") else {})},
                     start={"matmul_precision": self.matmul_precision_effective})
         except BaseException:

@@ -659,7 +659,8 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
     rows: dict = {}
     for r in ctx.runs:
         d, rec = r["cfg"]["data"], r["info"].get("data", {})
-        key = rec.get("fingerprint") or d
+        ck = (r["cfg"].get("data_first_checkpoint", 0), r["cfg"].get("data_last_checkpoint", 0))
+        key = (rec.get("fingerprint") or d, ck)  # a checkpoint range is other data from the same file
         if key in rows:
             rows[key]["n"] += 1
             continue
@@ -667,13 +668,14 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
         if summ:
             family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
         elif os.path.exists(d):  # a run older than the summary
-            ds = load(d, verify=False)
+            ds = load(d, verify=False).with_checkpoints(*ck)
             family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
         else:
             continue
-        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile, avg=avg, n=1,
+        part = f", checkpoints {ck[0]}..{ck[1] or 'last'}" if any(ck) else ""
+        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile + part, avg=avg, n=1,
                          fp=rec.get("fingerprint"), cpu=((summ or {}).get("written_on") or {}).get("capability"))
-    names = Counter(v["name"] for v in rows.values())
+    names = Counter(name for name, _ in {(v["name"], v["fp"]) for v in rows.values()})  # contents per file name
     t9 = table9_dataset_returns()
     md = ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper | runs |",
           "|---|---|---|---|---|"]

@@ -23,12 +23,12 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import h5py
 import numpy as np
 
-from tcmrl.errors import DataError
+from tcmrl.errors import ConfigError, DataError
 from tcmrl.files import atomic_path
 
 FORMAT = "tcmrl-offline-meta-rl"
@@ -82,6 +82,21 @@ class Dataset:
     def task_ids(self, split: str) -> np.ndarray:
         sel = {"train": ~self.is_test, "test": self.is_test, "all": np.ones_like(self.is_test)}[split]
         return np.flatnonzero(sel)
+
+    def with_checkpoints(self, first: int = 0, last: int = 0) -> Dataset:
+        """This dataset with only the trajectories of behaviour checkpoints ``first <= checkpoint_id <= last``
+        (0: no bound; both 0: self). Every task must keep some (a ConfigError naming the two config fields)."""
+        if not first and not last:
+            return self
+        ck = self.trajectories["checkpoint_id"]
+        keep = (ck >= first) & ((ck <= last) if last else True)
+        kept = np.unique(self.trajectories["task_id"][keep])
+        if len(kept) < self.n_tasks:
+            have = ", ".join(str(int(c)) for c in np.unique(ck))
+            raise ConfigError(f"{self.path or 'dataset'}: config fields 'data_first_checkpoint' = {first}, "
+                              f"'data_last_checkpoint' = {last} leave {self.n_tasks - len(kept)} of "
+                              f"{self.n_tasks} tasks without trajectories (its checkpoints: {have})")
+        return replace(self, trajectories={k: v[keep] for k, v in self.trajectories.items()})
 
 
 def _write_header(f: h5py.File, ds: Dataset) -> None:
