@@ -13,8 +13,7 @@ import argparse
 import numpy as np
 import torch
 
-from tcmrl.agent import Agent, read_split, resolve_data
-from tcmrl.data import load
+from tcmrl.agent import Agent, load_run_data, read_split
 from tcmrl.envs import get_family
 from tcmrl.evaluation import meta_test, strategy_train_contexts
 from tcmrl.nets import matmul_precision
@@ -34,7 +33,7 @@ def main() -> None:
         fam = get_family(cfg.family, **read_split(run, cfg))
         cells = []
         with matmul_precision(cfg.matmul_precision):
-            tc = strategy_train_contexts(agent, load(resolve_data(run, cfg, None), family=cfg.family))
+            tc = strategy_train_contexts(agent, load_run_data(run, cfg))
             for e in args.episodes:
                 r = [meta_test(agent, fam, fam.test_tasks, e, cfg.explore_steps, seed=s, train_contexts=tc)
                      ["final_return"].mean() for s in range(args.seeds)]

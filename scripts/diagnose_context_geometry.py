@@ -11,10 +11,10 @@ import sys
 import numpy as np
 import torch
 
-from tcmrl.agent import Agent, read_split, resolve_data
+from tcmrl.agent import Agent, load_run_data, read_split
 from tcmrl.analysis.contexts import context_geometry, context_metrics
 from tcmrl.cli import POSITIVE, _Parser
-from tcmrl.data import TaskData, load
+from tcmrl.data import TaskData
 from tcmrl.envs import get_family
 from tcmrl.errors import TcmrlError
 from tcmrl.evaluation import offline_trajectory_contexts
@@ -30,7 +30,7 @@ def main() -> None:
     agent = Agent.load(a.run)
     cfg = agent.cfg
     fam = get_family(cfg.family, **read_split(a.run, cfg))
-    ds = load(resolve_data(a.run, cfg, a.data), family=cfg.family)
+    ds = load_run_data(a.run, cfg, a.data)
     ids, c = offline_trajectory_contexts(agent, TaskData.from_dataset(ds, "all"), a.per_task, seed=0)
     scalar = None if fam.spec.task_scalar is None else np.array([fam.spec.task_scalar(fam.task_params(int(i)))
                                                                 for i in ids])

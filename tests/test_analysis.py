@@ -632,3 +632,56 @@ def test_table1_beside_the_paper_orders_every_measured_method():
     assert rows["inter_l1"] == ["TCMRL > GENTLE > FOCAL", "TCMRL > GENTLE", "yes"]
     only_focal = "\n".join(table1_against_paper({"TCMRL": ours["TCMRL"], "FOCAL": ours["FOCAL"]}))
     assert "| inter_euclidean | TCMRL > FOCAL | (not in the paper) | yes |" in only_focal
+
+
+def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_path):
+    """scripts/diagnose_cheetah_modes.py: its per-trajectory modes equal a per-step loop on random observations,
+    its data table counts them per behaviour checkpoint, it prints one row per test task by goal velocity, and
+    a run of another family is one line, status 2."""
+    import subprocess
+    import sys
+
+    from tcmrl.config import make_train_config
+    from tcmrl.data import collect
+    from tcmrl.train import Trainer
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(root, "scripts"))
+    try:
+        from diagnose_cheetah_modes import SETTLE, trajectory_modes
+    finally:
+        sys.path.pop(0)
+    g = np.random.default_rng(0)
+    obs = g.normal(0, 1.2, (30, 80, 20))
+    obs[:, :, 1] = g.normal(0, 0.5, (30, 80))  # the pitch passes pi/2 in some trajectories only
+    obs[:10, :, 8] = g.normal(0, 0.02, (10, 80))  # some stand still
+    lengths, goal = g.integers(1, 81, 30), g.uniform(0, 3, 30)
+    modes = trajectory_modes(obs, lengths, goal)
+    for n in range(30):  # the obvious loop
+        flip = any(abs(obs[n, t, 1]) > np.pi / 2 for t in range(lengths[n]))
+        late = [obs[n, t, 8] for t in range(SETTLE, lengths[n])]
+        v = sum(late) / len(late) if late else 0.0
+        assert modes["flipped"][n] == flip and modes["stalled"][n] == (abs(v) < 0.1)
+        assert modes["on_target"][n] == (abs(v - goal[n]) < 0.3)
+    assert modes["stalled"][:10].sum() >= 5 and modes["flipped"].any() and not modes["flipped"].all()
+
+    data = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d"), progress=False, total_steps=60,
+                   random_steps=60, update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=2)
+    Trainer(make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, steps=2), str(tmp_path / "r")).fit(
+        progress=False)
+    script = os.path.join(root, "scripts", "diagnose_cheetah_modes.py")
+    p = subprocess.run([sys.executable, script, str(tmp_path / "r"), "--offline", "1", "--resets", "1"],
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    from tcmrl.data import load
+
+    ds = load(data)
+    tr = ds.trajectories
+    m = trajectory_modes(tr["observations"], tr["lengths"], ds.task_params["velocity"][tr["task_id"], 0])
+    row = (f"{60:>20d} | {ds.n_trajectories:>12d} | {ds.returns().mean():6.1f} | "
+           + " | ".join(f"{m[k].mean():7.2f}" for k in ("flipped", "stalled", "on_target")))
+    assert "  " + row in p.stdout.splitlines()
+    goals = [float(ln.split("v*=")[1].split()[0]) for ln in p.stdout.splitlines() if "v*=" in ln]
+    assert len(goals) == 20 and goals == sorted(goals)
+    bad = subprocess.run([sys.executable, script, str(tmp_path / "nope")], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1

@@ -195,6 +195,15 @@ def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) ->
                       "pass --data PATH")
 
 
+def load_run_data(run_dir: str, cfg: TrainConfig, override: str | None = None):
+    """The dataset the run trained on, as it trained on it: its file (``resolve_data``) and its checkpoint range
+    (``data_first_checkpoint``, ``data_last_checkpoint``)."""
+    from tcmrl.data import load
+
+    ds = load(resolve_data(run_dir, cfg, override), family=cfg.family)
+    return ds.with_checkpoints(cfg.data_first_checkpoint, cfg.data_last_checkpoint)
+
+
 def read_split(run_dir: str, cfg: TrainConfig) -> dict:
     """``get_family`` arguments of the run's task split: from ``split.json`` (written by the Trainer), or,
     for runs made before it existed, from the dataset file's attributes."""

@@ -193,8 +193,8 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     import os
     import time
 
-    from tcmrl.agent import Agent, read_split, resolve_data
-    from tcmrl.data import TaskData, load
+    from tcmrl.agent import Agent, load_run_data, read_split
+    from tcmrl.data import TaskData
     from tcmrl.envs import get_family
     from tcmrl.errors import ConfigError
     from tcmrl.files import atomic_path, ensure_dir, write_json
@@ -220,8 +220,7 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     if variant is not None:  # a 'full' run meta-tested as a test-time variant: results in eval-<variant>/
         results["test_time_variant"] = variant
     arrays: dict[str, np.ndarray] = {}
-    ds = load(resolve_data(run_dir, cfg, data), family=cfg.family).with_checkpoints(cfg.data_first_checkpoint,
-                                                                                  cfg.data_last_checkpoint)
+    ds = load_run_data(run_dir, cfg, data)
     all_data = TaskData.from_dataset(ds, "all")
     with matmul_precision(precision):
         train_ctx = strategy_train_contexts(agent, ds, seed)

@@ -1,0 +1,119 @@
+"""Half-Cheetah-Vel: does the policy run, stand still or lie on its back, and does its data?
+
+Two tables for a run's current checkpoint (it reads the checkpoint, which is written atomically, so a run in
+training can be watched):
+
+1. the run's data (its checkpoint range, ``data_first_checkpoint``), per behaviour checkpoint: average return,
+   the share of trajectories that flip (|torso pitch| > pi/2 at some step), stall (mean |x velocity| < 0.1
+   after step 50) or run on target (|mean x velocity - v*| < 0.3 after step 50);
+2. per test task, ordered by goal velocity v*: deterministic episodes from ``--resets`` initial states on each
+   of ``--offline`` contexts of the task's own offline trajectories, and on the context adapted online
+   (Algorithm 2, evaluation seed 0): their mean return and how many stalled, flipped or ran on target (the
+   same tests as for the data).
+
+A policy that stands still (v = 0) or flips on tasks whose own offline contexts it is given has inherited a
+mode of its data, not misread the task.
+
+    python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3]
+"""
+
+import os
+import sys
+
+import numpy as np
+import torch
+
+from tcmrl.agent import Agent, load_run_data, read_split
+from tcmrl.cli import POSITIVE, _Parser
+from tcmrl.data import TaskData
+from tcmrl.envs import get_family
+from tcmrl.errors import TcmrlError
+from tcmrl.evaluation import _windows, meta_test
+
+PITCH, X_VEL = 1, 8  # observation columns: qpos[2] (torso pitch), qvel[0] (forward velocity)
+SETTLE = 50  # steps left out of the mean velocity (the start from rest)
+
+
+def trajectory_modes(obs: np.ndarray, lengths: np.ndarray, goal: np.ndarray) -> dict[str, np.ndarray]:
+    """Per trajectory (obs (N, H, 20), lengths (N,), goal velocity (N,)): flipped, stalled, on target."""
+    t = np.arange(obs.shape[1])
+    valid = t[None] < lengths[:, None]
+    late = valid & (t[None] >= SETTLE)
+    v = (obs[..., X_VEL] * late).sum(1) / np.maximum(late.sum(1), 1)
+    return {"flipped": (np.abs(obs[..., PITCH]) * valid).max(1) > np.pi / 2, "stalled": np.abs(v) < 0.1,
+            "on_target": np.abs(v - goal) < 0.3}
+
+
+def data_table(ds) -> list[str]:
+    tr = ds.trajectories
+    goal = ds.task_params["velocity"].reshape(ds.n_tasks, -1)[tr["task_id"], 0]
+    modes = trajectory_modes(tr["observations"], tr["lengths"], goal)
+    ret = ds.returns()
+    lines = ["behaviour checkpoint | trajectories | return | flipped | stalled | on target"]
+    for c in np.unique(tr["checkpoint_id"]):
+        s = tr["checkpoint_id"] == c
+        lines.append(f"{int(c):>20d} | {int(s.sum()):>12d} | {ret[s].mean():6.1f} | "
+                     + " | ".join(f"{modes[k][s].mean():7.2f}" for k in ("flipped", "stalled", "on_target")))
+    lines.append(f"{'all':>20s} | {len(ret):>12d} | {ret.mean():6.1f} | "
+                 + " | ".join(f"{modes[k].mean():7.2f}" for k in ("flipped", "stalled", "on_target")))
+    return lines
+
+
+def episode(agent, fam, task: int, ctx: torch.Tensor, seed: int) -> tuple[float, float, bool]:
+    """One deterministic episode on context ``ctx`` (z,): return, mean x velocity after SETTLE, flipped."""
+    env = fam.make_env(task)
+    obs, _ = env.reset(seed=seed)
+    ret, vs, flipped = 0.0, [], False
+    for _ in range(fam.horizon):
+        obs, r, term, trunc, info = env.step(agent.act_numpy(obs[None].astype(np.float32), ctx[None], True)[0])
+        ret, flipped = ret + float(r), flipped or abs(env.unwrapped.data.qpos[2]) > np.pi / 2
+        vs.append(info["x_velocity"])
+        if term or trunc:
+            break
+    env.close()
+    return ret, float(np.mean(vs[SETTLE:] or vs)), flipped
+
+
+def summary(cells: list, goal: float) -> str:
+    """Mean return, then how many of the episodes stalled / flipped / ran on target."""
+    r, v, f = (np.array(x) for x in zip(*cells))
+    return (f"{r.mean():7.1f}  {int((np.abs(v) < 0.1).sum()):2d} {int(f.sum()):2d} "
+            f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}")
+
+
+def main() -> None:
+    p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
+    p.add_argument("run")
+    p.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
+    p.add_argument("--offline", type=POSITIVE, default=3, help="offline contexts per test task (default 3)")
+    p.add_argument("--resets", type=POSITIVE, default=3, help="initial states (reset seeds) per context (default 3)")
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    agent = Agent.load(a.run)
+    cfg = agent.cfg
+    if cfg.family != "cheetah-vel":
+        raise TcmrlError(f"{a.run}: a run of family '{cfg.family}'; this diagnostic reads Half-Cheetah-Vel runs")
+    fam = get_family(cfg.family, **read_split(a.run, cfg))
+    ds = load_run_data(a.run, cfg, a.data)
+    print(f"{a.run}: {cfg.method}, seed {cfg.seed}, step {agent.step}; its data ({os.path.basename(cfg.data)}):")
+    print("\n".join("  " + ln for ln in data_table(ds)))
+    ids = np.array(sorted(fam.test_tasks, key=lambda k: fam.task_params(k)["velocity"][0]))
+    data = TaskData.from_dataset(ds, "all")
+    w, m = _windows(data, np.searchsorted(data.task_ids, ids), a.offline, np.random.default_rng(0))
+    with torch.no_grad():
+        offline = agent.context(w, m, 2)  # (tasks, offline, z)
+        online = torch.as_tensor(meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=0)
+                                 ["adapted_context"])
+    print(f"test tasks by goal velocity, deterministic episodes from {a.resets} initial states each: mean return, "
+          f"then stalled, flipped, on target of them | on {a.offline} offline contexts | on the online-adapted one")
+    for k, t in enumerate(ids):
+        goal = float(fam.task_params(int(t))["velocity"][0])
+        off = [episode(agent, fam, int(t), c, s) for c in offline[k] for s in range(a.resets)]
+        on = [episode(agent, fam, int(t), online[k], s) for s in range(a.resets)]
+        print(f"  task {int(t):3d} v*={goal:4.2f} | {summary(off, goal)} | {summary(on, goal)}")
+
+if __name__ == "__main__":
+    try:
+        main()
+    except TcmrlError as e:  # bad input: one line, status 2, as the CLI
+        sys.exit(print(f"diagnose_cheetah_modes.py: error: {e}", file=sys.stderr) or 2)
