@@ -15,6 +15,9 @@ A policy that stands still (v = 0) or flips on tasks whose own offline contexts 
 mode of its data, not misread the task.
 
     python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3]
+
+With ``--results F ...`` it only splits those meta-tests' OOD returns into the test tasks with v* < 2 and
+v* >= 2 (the data's own average beside each), which is where checkpoints of one run differ.
 """
 
 import os
@@ -81,9 +84,26 @@ def summary(cells: list, goal: float) -> str:
             f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}")
 
 
+def split_by_velocity(results: str, fam, dataset_means: np.ndarray, at: float = 2.0) -> str:
+    """The OOD return of an ``eval/results.json`` on the test tasks with v* < ``at`` and v* >= ``at``, beside
+    the data's own average return on those tasks."""
+    import json
+
+    with open(results) as fh:
+        r = json.load(fh)
+    ids, x = np.array(r["ood"]["task_ids"]), np.array(r["ood"]["per_task_return"])
+    fast = np.array([fam.task_params(int(k))["velocity"][0] >= at for k in ids])
+    cells = [f"v* {op} {at:g}: {x[sel].mean():7.1f} (data {dataset_means[ids[sel]].mean():7.1f}, "
+             f"{int(sel.sum())} tasks)" for op, sel in (("<", ~fast), (">=", fast))]
+    return f"{r['method']} seed {r['seed']} step {r['step']}: OOD {x.mean():7.1f}; " + "; ".join(cells)
+
+
 def main() -> None:
     p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
+    p.add_argument("--results", nargs="+", metavar="RESULTS_JSON",
+                   help="instead: split these meta-tests' OOD returns (eval/results.json of runs on RUN's data "
+                        "and split, e.g. evidence/midrun/...) by goal velocity, and stop")
     p.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     p.add_argument("--offline", type=POSITIVE, default=3, help="offline contexts per test task (default 3)")
     p.add_argument("--resets", type=POSITIVE, default=3, help="initial states (reset seeds) per context (default 3)")
@@ -95,6 +115,11 @@ def main() -> None:
         raise TcmrlError(f"{a.run}: a run of family '{cfg.family}'; this diagnostic reads Half-Cheetah-Vel runs")
     fam = get_family(cfg.family, **read_split(a.run, cfg))
     ds = load_run_data(a.run, cfg, a.data)
+    if a.results:
+        tid, ret = ds.trajectories["task_id"], ds.returns()
+        means = np.array([ret[tid == k].mean() for k in range(ds.n_tasks)])
+        print("\n".join(split_by_velocity(f, fam, means) for f in a.results))
+        return
     print(f"{a.run}: {cfg.method}, seed {cfg.seed}, step {agent.step}; its data ({os.path.basename(cfg.data)}):")
     print("\n".join("  " + ln for ln in data_table(ds)))
     ids = np.array(sorted(fam.test_tasks, key=lambda k: fam.task_params(k)["velocity"][0]))

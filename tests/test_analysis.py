@@ -643,6 +643,7 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
 
     from tcmrl.config import make_train_config
     from tcmrl.data import collect
+    from tcmrl.evaluation import evaluate_run
     from tcmrl.train import Trainer
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -683,5 +684,14 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     assert "  " + row in p.stdout.splitlines()
     goals = [float(ln.split("v*=")[1].split()[0]) for ln in p.stdout.splitlines() if "v*=" in ln]
     assert len(goals) == 20 and goals == sorted(goals)
+    res = str(tmp_path / "r" / "eval" / "results.json")  # --results: the OOD return split by goal velocity
+    evaluate_run(str(tmp_path / "r"), splits=("test",), eval_seeds=1)
+    r = json.load(open(res))["ood"]
+    x, v = np.array(r["per_task_return"]), np.array([ds.task_params["velocity"][k, 0] for k in r["task_ids"]])
+    split = subprocess.run([sys.executable, script, str(tmp_path / "r"), "--results", res], capture_output=True,
+                           text=True)
+    assert split.returncode == 0, split.stderr
+    assert f"OOD {x.mean():7.1f}; v* < 2: {x[v < 2].mean():7.1f}" in split.stdout
+    assert f"v* >= 2: {x[v >= 2].mean():7.1f}" in split.stdout
     bad = subprocess.run([sys.executable, script, str(tmp_path / "nope")], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
