@@ -352,11 +352,10 @@ def check(cfg: TrainConfig) -> None:
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
     for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
-              "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden"):
+              "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden", "data_first_checkpoint",
+              "data_last_checkpoint"):
         if getattr(cfg, k) < 0:
             raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
-    if cfg.data_first_checkpoint < 0 or cfg.data_last_checkpoint < 0:
-        raise ConfigError("config fields 'data_first_checkpoint' and 'data_last_checkpoint' must be >= 0")
     if cfg.data_last_checkpoint and cfg.data_last_checkpoint < cfg.data_first_checkpoint:
         raise ConfigError(f"config field 'data_last_checkpoint' = {cfg.data_last_checkpoint} is below "
                           f"'data_first_checkpoint' = {cfg.data_first_checkpoint}")
