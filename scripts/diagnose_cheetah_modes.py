@@ -12,9 +12,12 @@ training can be watched):
    same tests as for the data).
 
 A policy that stands still (v = 0) or flips on tasks whose own offline contexts it is given has inherited a
-mode of its data, not misread the task.
+mode of its data or of its training, not misread the task. Each cell also gives the policy's mean std and mean
+|tanh(mean)| ("mu") over the visited states: a stall at small mu is a wide Gaussian centred near zero torque,
+one at large mu a held posture (a fixed point of the deterministic closed loop). ``--stochastic`` samples the
+offline-context episodes' actions instead (seeded), to see whether the samples of the same policy move.
 
-    python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3]
+    python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3] [--stochastic]
 
 With ``--results F ...`` it only splits those meta-tests' OOD returns into the test tasks with v* < 2 and
 v* >= 2 (the data's own average beside each), which is where checkpoints of one run differ.
@@ -32,6 +35,7 @@ from tcmrl.data import TaskData
 from tcmrl.envs import get_family
 from tcmrl.errors import TcmrlError
 from tcmrl.evaluation import _windows, meta_test
+from tcmrl.nets import LOG_STD_MAX, LOG_STD_MIN
 
 PITCH, X_VEL = 1, 8  # observation columns: qpos[2] (torso pitch), qvel[0] (forward velocity)
 SETTLE = 50  # steps left out of the mean velocity (the start from rest)
@@ -62,26 +66,36 @@ def data_table(ds) -> list[str]:
     return lines
 
 
-def episode(agent, fam, task: int, ctx: torch.Tensor, seed: int) -> tuple[float, float, bool]:
-    """One deterministic episode on context ``ctx`` (z,): return, mean x velocity after SETTLE, flipped."""
+def episode(agent, fam, task: int, ctx: torch.Tensor, seed: int, stochastic: bool = False) -> tuple:
+    """One episode on context ``ctx`` (z,), deterministic (tanh of the Gaussian's mean) or, with ``stochastic``,
+    sampled (noise seeded by ``seed``): return, mean x velocity after SETTLE, flipped, and the policy's mean
+    pre-tanh std and mean |tanh(mean)| over the visited states (a wide Gaussian whose mean sits near 0 gives
+    small deterministic torques: the cheetah stands still although its samples would move it)."""
     env = fam.make_env(task)
     obs, _ = env.reset(seed=seed)
-    ret, vs, flipped = 0.0, [], False
+    gen = torch.Generator(device=agent.device).manual_seed(seed) if stochastic else None
+    ret, vs, stds, mags, flipped = 0.0, [], [], [], False
     for _ in range(fam.horizon):
-        obs, r, term, trunc, info = env.step(agent.act_numpy(obs[None].astype(np.float32), ctx[None], True)[0])
+        sc = torch.cat([agent.tensor(obs[None]), ctx[None]], -1)
+        with torch.no_grad():
+            mean, log_std = agent.ac.pi_dist(sc)
+            a = agent.ac.act(sc, not stochastic, gen)[0].cpu().numpy()
+        stds.append(float(log_std.clamp(LOG_STD_MIN, LOG_STD_MAX).exp().mean()))
+        mags.append(float(mean.tanh().abs().mean()))
+        obs, r, term, trunc, info = env.step(a)
         ret, flipped = ret + float(r), flipped or abs(env.unwrapped.data.qpos[2]) > np.pi / 2
         vs.append(info["x_velocity"])
         if term or trunc:
             break
     env.close()
-    return ret, float(np.mean(vs[SETTLE:] or vs)), flipped
+    return ret, float(np.mean(vs[SETTLE:] or vs)), flipped, float(np.mean(stds)), float(np.mean(mags))
 
 
 def summary(cells: list, goal: float) -> str:
     """Mean return, then how many of the episodes stalled / flipped / ran on target."""
-    r, v, f = (np.array(x) for x in zip(*cells))
+    r, v, f, std, mag = (np.array(x) for x in zip(*cells))
     return (f"{r.mean():7.1f}  {int((np.abs(v) < 0.1).sum()):2d} {int(f.sum()):2d} "
-            f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}")
+            f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}  std {std.mean():4.2f} mu {mag.mean():4.2f}")
 
 
 def split_by_velocity(results: str, fam, dataset_means: np.ndarray, at: float = 2.0) -> str:
@@ -107,6 +121,8 @@ def main() -> None:
     p.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     p.add_argument("--offline", type=POSITIVE, default=3, help="offline contexts per test task (default 3)")
     p.add_argument("--resets", type=POSITIVE, default=3, help="initial states (reset seeds) per context (default 3)")
+    p.add_argument("--stochastic", action="store_true",
+                   help="the offline-context episodes sample their actions (seeded) instead of acting on the mean")
     a = p.parse_args()
     torch.set_num_threads(1)
     agent = Agent.load(a.run)
@@ -129,11 +145,13 @@ def main() -> None:
         offline = agent.context(w, m, 2)  # (tasks, offline, z)
         online = torch.as_tensor(meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=0)
                                  ["adapted_context"])
-    print(f"test tasks by goal velocity, deterministic episodes from {a.resets} initial states each: mean return, "
-          f"then stalled, flipped, on target of them | on {a.offline} offline contexts | on the online-adapted one")
+    kind = "sampled" if a.stochastic else "deterministic"
+    print(f"test tasks by goal velocity, episodes from {a.resets} initial states each: mean return, then stalled, "
+          f"flipped, on target of them, the policy's mean std and mean abs(tanh(mean)) (mu) | on {a.offline} "
+          f"offline contexts ({kind}) | on the online-adapted one (deterministic)")
     for k, t in enumerate(ids):
         goal = float(fam.task_params(int(t))["velocity"][0])
-        off = [episode(agent, fam, int(t), c, s) for c in offline[k] for s in range(a.resets)]
+        off = [episode(agent, fam, int(t), c, s, a.stochastic) for c in offline[k] for s in range(a.resets)]
         on = [episode(agent, fam, int(t), online[k], s) for s in range(a.resets)]
         print(f"  task {int(t):3d} v*={goal:4.2f} | {summary(off, goal)} | {summary(on, goal)}")
 

@@ -684,6 +684,17 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     assert "  " + row in p.stdout.splitlines()
     goals = [float(ln.split("v*=")[1].split()[0]) for ln in p.stdout.splitlines() if "v*=" in ln]
     assert len(goals) == 20 and goals == sorted(goals)
+    # --stochastic: the offline-context episodes sample their actions, seeded (two runs print the same rows),
+    # and differ from the deterministic ones; the online column stays deterministic
+    sampled = [subprocess.run([sys.executable, script, str(tmp_path / "r"), "--offline", "1", "--resets", "1",
+                               "--stochastic"], capture_output=True, text=True) for _ in range(2)]
+    assert sampled[0].returncode == 0, sampled[0].stderr
+    assert sampled[0].stdout == sampled[1].stdout and "(sampled)" in sampled[0].stdout
+    rows = {ln.split("|")[0]: ln.split("|") for ln in p.stdout.splitlines() if "v*=" in ln}
+    rows_s = {ln.split("|")[0]: ln.split("|") for ln in sampled[0].stdout.splitlines() if "v*=" in ln}
+    assert all(len(r) == 3 for r in (*rows.values(), *rows_s.values()))
+    assert rows.keys() == rows_s.keys() and all(rows[k][2] == rows_s[k][2] for k in rows)
+    assert any(rows[k][1] != rows_s[k][1] for k in rows)
     res = str(tmp_path / "r" / "eval" / "results.json")  # --results: the OOD return split by goal velocity
     evaluate_run(str(tmp_path / "r"), splits=("test",), eval_seeds=1)
     r = json.load(open(res))["ood"]
