@@ -17,7 +17,8 @@ mode of its data or of its training, not misread the task. Each cell also gives 
 one at large mu a held posture (a fixed point of the deterministic closed loop). ``--stochastic`` samples the
 offline-context episodes' actions instead (seeded), to see whether the samples of the same policy move.
 
-    python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3] [--stochastic]
+    python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3] \
+        [--stochastic]
 
 With ``--results F ...`` it only splits those meta-tests' OOD returns into the test tasks with v* < 2 and
 v* >= 2 (the data's own average beside each), which is where checkpoints of one run differ.
@@ -91,9 +92,11 @@ def episode(agent, fam, task: int, ctx: torch.Tensor, seed: int, stochastic: boo
     return ret, float(np.mean(vs[SETTLE:] or vs)), flipped, float(np.mean(stds)), float(np.mean(mags))
 
 
-def summary(cells: list, goal: float) -> str:
-    """Mean return, then how many of the episodes stalled / flipped / ran on target."""
+def summary(cells: list, goal) -> str:
+    """Mean return, then how many of the episodes stalled / flipped / ran on target (``goal``: v* of all the
+    episodes, or one per episode), and the policy's mean std and mu."""
     r, v, f, std, mag = (np.array(x) for x in zip(*cells))
+    goal = np.broadcast_to(np.asarray(goal, dtype=float), r.shape)
     return (f"{r.mean():7.1f}  {int((np.abs(v) < 0.1).sum()):2d} {int(f.sum()):2d} "
             f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}  std {std.mean():4.2f} mu {mag.mean():4.2f}")
 
@@ -149,11 +152,21 @@ def main() -> None:
     print(f"test tasks by goal velocity, episodes from {a.resets} initial states each: mean return, then stalled, "
           f"flipped, on target of them, the policy's mean std and mean abs(tanh(mean)) (mu) | on {a.offline} "
           f"offline contexts ({kind}) | on the online-adapted one (deterministic)")
+    groups = {"v* < 2": ([], [], []), "v* >= 2": ([], [], [])}  # offline cells, online cells, their goals
     for k, t in enumerate(ids):
         goal = float(fam.task_params(int(t))["velocity"][0])
         off = [episode(agent, fam, int(t), c, s, a.stochastic) for c in offline[k] for s in range(a.resets)]
         on = [episode(agent, fam, int(t), online[k], s) for s in range(a.resets)]
         print(f"  task {int(t):3d} v*={goal:4.2f} | {summary(off, goal)} | {summary(on, goal)}")
+        g_off, g_on, goals = groups["v* < 2" if goal < 2 else "v* >= 2"]
+        g_off += off
+        g_on += on
+        goals.append(goal)
+    for name, (g_off, g_on, goals) in groups.items():  # the episodes of all the tasks of a group
+        if goals:
+            per = len(g_off) // len(goals)
+            print(f"  all {len(goals):2d} tasks {name:>7s} | {summary(g_off, np.repeat(goals, per))}"
+                  f" | {summary(g_on, np.repeat(goals, a.resets))}")
 
 if __name__ == "__main__":
     try:

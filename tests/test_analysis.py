@@ -691,6 +691,17 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     assert sampled[0].returncode == 0, sampled[0].stderr
     assert sampled[0].stdout == sampled[1].stdout and "(sampled)" in sampled[0].stdout
     rows = {ln.split("|")[0]: ln.split("|") for ln in p.stdout.splitlines() if "v*=" in ln}
+    # the two "all tasks" lines sum the per-task counts (1 episode per task here) of their velocity groups
+    agg = {ln.split("|")[0].split("tasks")[1].strip(): ln.split("|") for ln in p.stdout.splitlines()
+           if ln.startswith("  all ")}
+    assert set(agg) <= {"v* < 2", "v* >= 2"} and agg
+    for name, cells in agg.items():
+        mine = [r for k, r in rows.items() if (float(k.split("v*=")[1]) < 2) == (name == "v* < 2")]
+        for col in (1, 2):
+            counts = np.array([[int(x) for x in r[col].split()[1:4]] for r in mine]).sum(0)
+            assert [int(x) for x in cells[col].split()[1:4]] == counts.tolist()
+            assert cells[col].split()[5] == str(len(mine))
+            assert abs(float(cells[col].split()[0]) - np.mean([float(r[col].split()[0]) for r in mine])) < 0.06
     rows_s = {ln.split("|")[0]: ln.split("|") for ln in sampled[0].stdout.splitlines() if "v*=" in ln}
     assert all(len(r) == 3 for r in (*rows.values(), *rows_s.values()))
     assert rows.keys() == rows_s.keys() and all(rows[k][2] == rows_s[k][2] for k in rows)
