@@ -8,17 +8,22 @@ OUT=${1:-datasets}
 mkdir -p logs "$OUT"
 # One BLAS/OpenMP thread: leaves the second core free (two processes with 2 threads each thrash).
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-run() {  # family profile
-  local log="logs/collect-$1-$2.log"
-  echo "== $(date -u +%FT%TZ) start $1/$2" >> "$log"
-  /usr/bin/time -f "== wall %e s, max RSS %M KB" .venv/bin/tcmrl collect --family "$1" --profile "$2" \
-      --out "$OUT" --quiet >> "$log" 2>&1
+run() {  # family profile [out-dir [--set K=V ...]]
+  local fam=$1 prof=$2 out=${3:-$OUT} log="logs/collect-$1-$2${3:+-${3##*/}}.log"
+  shift $(( $# < 3 ? $# : 3 ))
+  echo "== $(date -u +%FT%TZ) start $fam/$prof" >> "$log"
+  /usr/bin/time -f "== wall %e s, max RSS %M KB" .venv/bin/tcmrl collect --family "$fam" --profile "$prof" \
+      --out "$out" --quiet "$@" >> "$log" 2>&1
 }
 # Each family is one resumable call; pass family names to make only those (default: all, in this order).
 ALL="point-robot sparse-point-robot sparse-point-robot-pearl point-robot-wind cheetah-vel hopper-rand-params
      walker-rand-params ant-goal humanoid-dir"
+# Not in the default list: cheetah-vel-n50-12-15k, the fast schedule's behaviour checkpoints 12k and 15k with the
+# paper's 50 trajectories per checkpoint and task (Appendix H.1; fast keeps 10), in OUT/n50-12-15k/ (session 19).
 for fam in ${FAMILIES:-$ALL}; do
   case $fam in
+    cheetah-vel-n50-12-15k) run cheetah-vel fast "$OUT/n50-12-15k" --set n_traj=50 --set total_steps=15000 \
+        --set keep_from=12000 --set keep_to=15000 ;;
     *point-robot*) run "$fam" paper ;;
     *) run "$fam" fast ;;
   esac
