@@ -16,9 +16,13 @@ mode of its data or of its training, not misread the task. Each cell also gives 
 |tanh(mean)| ("mu") over the visited states: a stall at small mu is a wide Gaussian centred near zero torque,
 one at large mu a held posture (a fixed point of the deterministic closed loop). ``--stochastic`` samples the
 offline-context episodes' actions instead (seeded), to see whether the samples of the same policy move.
+``--critic`` runs no episodes: on the test tasks' own offline states it compares the critic's Q of the data's
+action with that of the policy's, beside the BRAC divergence term that the actor loss adds (session 19: Q is flat
+in the action, within ~2 for action changes of ~1, while clip(alpha) D̂ is 50-400, so the actor follows the dual
+critic: it imitates, and its returns are those of its imitation).
 
     python scripts/diagnose_cheetah_modes.py runs/v2/cheetah-vel/tcmrl-full/seed1 [--data PATH] [--offline 3] \
-        [--stochastic]
+        [--stochastic | --critic]
 
 With ``--results F ...`` it only splits those meta-tests' OOD returns into the test tasks with v* < 2 and
 v* >= 2 (the data's own average beside each), which is where checkpoints of one run differ.
@@ -101,6 +105,38 @@ def summary(cells: list, goal) -> str:
             f"{int((np.abs(v - goal) < 0.3).sum()):2d} / {len(r)}  std {std.mean():4.2f} mu {mag.mean():4.2f}")
 
 
+@torch.no_grad()
+def critic_table(agent, cfg, ids, goals, w: dict, m: torch.Tensor, ctx: torch.Tensor) -> list[str]:
+    """Per test task, on the states of its own offline trajectories ``w`` (tasks, n, H, .) with each
+    trajectory's context ``ctx`` (tasks, n, z): the critic's min-Q of the data's action, of the deterministic
+    policy's action and of a policy sample; the "kl" divergence term of the deterministic action (its share of
+    the actor loss: clip(alpha) * D̂(s, a_det), Eq. of rl/brac_sac.py); and the distance of a_det from the data.
+    Q(a_det) below Q(a_data) means the actor has not climbed its own critic (the divergence holds it back);
+    above, that the critic itself ranks the policy's (non-running) action over the data's."""
+    import torch.nn.functional as F
+
+    ac = agent.ac
+    sc = torch.cat([w["obs"], ctx[:, :, None].expand(*w["obs"].shape[:3], ctx.shape[-1])], -1)
+    mean, log_std = ac.pi_dist(sc)
+    a_det = torch.tanh(mean)
+    a_smp = ac.pi(sc, generator=torch.Generator(device=sc.device).manual_seed(0), dist=(mean, log_std))[0]
+    q = {k: ac.q(sc.reshape(-1, sc.shape[-1]), a.reshape(-1, a.shape[-1])).min(0).values.view(sc.shape[:3])
+         for k, a in (("data", w["act"]), ("det", a_det), ("sample", a_smp))}
+    dual = lambda a: ac.dual(torch.cat([sc, a], -1)).squeeze(-1)  # noqa: E731
+    div = -F.softplus(dual(w["act"])) + torch.log(F.softplus(dual(a_det)) + 1e-8) + 1.0
+    alpha = float(ac.alpha_used(cfg))
+    dist = (a_det - w["act"]).norm(dim=-1)
+    mean_of = lambda x: ((x * m).sum((1, 2)) / m.sum((1, 2))).cpu().numpy()  # noqa: E731
+    rows = {k: mean_of(v) for k, v in (*q.items(), ("div", div), ("dist", dist))}
+    lines = [f"critic on the tasks' own offline states (alpha {alpha:.0f}): task, v*, Q(s, a_data), Q(s, a_det), "
+             "Q(s, a_sample), Q(a_det) - Q(a_data), alpha * D̂(s, a_det), |a_det - a_data|"]
+    for k, (t, g) in enumerate(zip(ids, goals)):
+        lines.append(f"  task {int(t):3d} v*={g:4.2f} | {rows['data'][k]:8.1f} {rows['det'][k]:8.1f} "
+                     f"{rows['sample'][k]:8.1f} | {rows['det'][k] - rows['data'][k]:+7.1f} | "
+                     f"{alpha * rows['div'][k]:7.1f} | {rows['dist'][k]:5.2f}")
+    return lines
+
+
 def split_by_velocity(results: str, fam, dataset_means: np.ndarray, at: float = 2.0) -> str:
     """The OOD return of an ``eval/results.json`` on the test tasks with v* < ``at`` and v* >= ``at``, beside
     the data's own average return on those tasks."""
@@ -124,6 +160,9 @@ def main() -> None:
     p.add_argument("--data", help="the run's dataset at another path (checked against run.json)")
     p.add_argument("--offline", type=POSITIVE, default=3, help="offline contexts per test task (default 3)")
     p.add_argument("--resets", type=POSITIVE, default=3, help="initial states (reset seeds) per context (default 3)")
+    p.add_argument("--critic", action="store_true",
+                   help="instead of episodes: the critic's Q of the data's and the policy's actions on the test "
+                        "tasks' own offline states (fast: no simulation)")
     p.add_argument("--stochastic", action="store_true",
                    help="the offline-context episodes sample their actions (seeded) instead of acting on the mean")
     a = p.parse_args()
@@ -146,6 +185,11 @@ def main() -> None:
     w, m = _windows(data, np.searchsorted(data.task_ids, ids), a.offline, np.random.default_rng(0))
     with torch.no_grad():
         offline = agent.context(w, m, 2)  # (tasks, offline, z)
+    goals = [float(fam.task_params(int(t))["velocity"][0]) for t in ids]
+    if a.critic:
+        print("\n".join(critic_table(agent, cfg, ids, goals, w, m, offline)))
+        return
+    with torch.no_grad():
         online = torch.as_tensor(meta_test(agent, fam, ids, cfg.adapt_episodes, cfg.explore_steps, seed=0)
                                  ["adapted_context"])
     kind = "sampled" if a.stochastic else "deterministic"
@@ -153,8 +197,7 @@ def main() -> None:
           f"flipped, on target of them, the policy's mean std and mean abs(tanh(mean)) (mu) | on {a.offline} "
           f"offline contexts ({kind}) | on the online-adapted one (deterministic)")
     groups = {"v* < 2": ([], [], []), "v* >= 2": ([], [], [])}  # offline cells, online cells, their goals
-    for k, t in enumerate(ids):
-        goal = float(fam.task_params(int(t))["velocity"][0])
+    for k, (t, goal) in enumerate(zip(ids, goals)):
         off = [episode(agent, fam, int(t), c, s, a.stochastic) for c in offline[k] for s in range(a.resets)]
         on = [episode(agent, fam, int(t), online[k], s) for s in range(a.resets)]
         print(f"  task {int(t):3d} v*={goal:4.2f} | {summary(off, goal)} | {summary(on, goal)}")

@@ -706,6 +706,39 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     assert all(len(r) == 3 for r in (*rows.values(), *rows_s.values()))
     assert rows.keys() == rows_s.keys() and all(rows[k][2] == rows_s[k][2] for k in rows)
     assert any(rows[k][1] != rows_s[k][1] for k in rows)
+    # --critic's table: its masked means over (trajectory, step) equal a loop over single states
+    from diagnose_cheetah_modes import critic_table
+
+    from tcmrl.agent import Agent
+
+    agent = Agent.load(str(tmp_path / "r"))
+    g = torch.Generator().manual_seed(0)
+    w = {"obs": torch.randn(2, 2, 5, 20, generator=g), "act": torch.rand(2, 2, 5, 6, generator=g) * 2 - 1}
+    mask = torch.rand(2, 2, 5, generator=g) > 0.3
+    mask[:, :, 0] = True
+    ctx = torch.rand(2, 2, agent.latent, generator=g) * 2 - 1
+    lines = critic_table(agent, agent.cfg, [7, 8], [0.5, 2.5], w, mask, ctx)
+    ac, alpha = agent.ac, float(agent.ac.alpha_used(agent.cfg).detach())
+    for k in range(2):
+        qd, qa, divs, dists = [], [], [], []
+        for j in range(2):
+            for t in range(5):
+                if not mask[k, j, t]:
+                    continue
+                sc = torch.cat([w["obs"][k, j, t], ctx[k, j]])[None]
+                a_det = torch.tanh(ac.pi_dist(sc)[0])
+                with torch.no_grad():
+                    qd.append(float(ac.q(sc, w["act"][k, j, t][None]).min(0).values))
+                    qa.append(float(ac.q(sc, a_det).min(0).values))
+                    d_b = ac.dual(torch.cat([sc, w["act"][k, j, t][None]], -1))
+                    d_p = ac.dual(torch.cat([sc, a_det], -1))
+                    divs.append(float(-torch.nn.functional.softplus(d_b)
+                                      + torch.log(torch.nn.functional.softplus(d_p) + 1e-8) + 1))
+                dists.append(float((a_det[0] - w["act"][k, j, t]).norm()))
+        cells = lines[1 + k].split("|")
+        q_data, q_det = (float(x) for x in cells[1].split()[:2])
+        assert abs(q_data - np.mean(qd)) < 0.051 and abs(q_det - np.mean(qa)) < 0.051
+        assert abs(float(cells[3]) - alpha * np.mean(divs)) < 0.051 and abs(float(cells[4]) - np.mean(dists)) < 0.006
     res = str(tmp_path / "r" / "eval" / "results.json")  # --results: the OOD return split by goal velocity
     evaluate_run(str(tmp_path / "r"), splits=("test",), eval_seeds=1)
     r = json.load(open(res))["ood"]
