@@ -1,5 +1,6 @@
 """Offline datasets: collection, storage round-trip, resume after a kill, validation, sampling."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -209,6 +210,13 @@ def test_info_and_minari_export(tmp_path, quick_file):
     assert s["tasks"] == {"train": 80, "test": 20} and s["paper_table9_avg_return"] == 7.24
     assert set(s["avg_return_per_checkpoint"]) == {200, 300, 400}
     assert "paper Table 9: 7.24" in format_summary(s)
+    # the fields set by --set are named beside the profile's note (which describes the profile, not them)
+    prof = dataclasses.asdict(make_config("sparse-point-robot", "quick"))
+    assert s["overridden"] == {k: v for k, v in TINY.items() if prof[k] != v} and s["overridden"]
+    assert f"fields unlike the profile's: {s['overridden']}" in format_summary(s)
+    plain = load(quick_file)
+    plain.config = {**prof}
+    assert summary(plain)["overridden"] == {} and "unlike" not in format_summary(summary(plain))
     # the CPU kind that wrote it: a float32 collection's bits depend on it (docs/data.md)
     assert s["written_on"]["capability"] == torch.backends.cpu.get_cpu_capability()
     assert f"({s['written_on']['capability']} kernels)" in format_summary(s)

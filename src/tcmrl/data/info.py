@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import numpy as np
@@ -29,6 +30,7 @@ def summary(ds: Dataset) -> dict:
         "paper_table9_avg_return": table9_dataset_returns().get(paper_family(ds.family)),
         "behaviour": {k: ds.config.get(k) for k in ("mode", "total_steps", "hidden", "n_hidden", "n_traj")},
         "profile_note": ds.config.get("note", ""),
+        "overridden": _overridden(ds),
         "package_version": ds.meta.get("package_version"), "created": ds.meta.get("created"),
         "wall_time_s": ds.meta.get("wall_time_s_last_session"),
         "written_on": ds.meta.get("cpu"),  # its kind decides the bits of a float32 collection (docs/data.md)
@@ -38,13 +40,26 @@ def summary(ds: Dataset) -> dict:
     return out
 
 
+def _overridden(ds: Dataset) -> dict:
+    """The config fields of the file that differ from its profile's (``--set``): the profile's note, which
+    ``tcmrl data info`` prints, describes the profile, not these."""
+    from tcmrl.data.collect import PROFILES, CollectConfig
+
+    base = PROFILES.get(ds.family, {}).get(ds.profile)
+    if base is None:
+        return {}
+    ref = dataclasses.asdict(CollectConfig(family=ds.family, profile=ds.profile, **base))
+    return {k: v for k, v in ds.config.items() if k in ref and k != "note" and ref[k] != v}
+
+
 def format_summary(s: dict) -> str:
     lines = [f"{s['file']}: {s['family']} / profile '{s['profile']}' (schema {s['schema_version']}, "
              f"tcmrl {s['package_version']}, created {s['created']})",
              f"  tasks {s['tasks']['train']} train / {s['tasks']['test']} test; {s['trajectories']} trajectories, "
              f"{s['transitions']} transitions (H = {s['horizon']}, obs {s['obs_dim']}, act {s['act_dim']}); "
              f"{s['terminated_trajectories']} end by termination",
-             f"  behaviour: {s['behaviour']}  ({s['profile_note']})",
+             f"  behaviour: {s['behaviour']}  (profile '{s['profile']}': {s['profile_note']})"
+             + (f"; fields unlike the profile's: {s['overridden']}" if s.get("overridden") else ""),
              f"  average return: all {s['avg_return']['all']:.2f} | train tasks {s['avg_return']['train']:.2f} | "
              f"test tasks {s['avg_return']['test']:.2f} | paper Table 9: {s['paper_table9_avg_return']}"]
     if "avg_dense_return" in s:
