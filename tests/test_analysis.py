@@ -603,6 +603,11 @@ def test_table9_has_a_row_per_dataset_content_and_says_when_one_name_has_two():
     assert "| cheetah-vel | cheetah-vel-fast.h5 (fast, checkpoints 12000..last) | -80.50 | -138.29 | 1 |" in ranged
     assert "| cheetah-vel | cheetah-vel-fast.h5 (fast) | -151.69 | -138.29 | 1 |" in ranged
     assert not any("two contents" in ln for ln in ranged)
+    fewer = run("aa" * 32, -140.0)  # the same content, 10 trajectories per checkpoint and task: another row
+    fewer["cfg"]["data_traj_per_checkpoint"] = 10
+    rows = table9_datasets_section(ReportContext(runs=[run("aa" * 32, -151.69), fewer], main={}, out_dir=""))
+    assert ("| cheetah-vel | cheetah-vel-fast.h5 (fast, 10 trajectories per checkpoint and task) | -140.00 | -138.29 "
+            "| 1 |") in rows
 
 
 def test_table1_beside_the_paper_orders_every_measured_method():

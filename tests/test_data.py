@@ -290,6 +290,22 @@ def test_a_checkpoint_range_keeps_exactly_those_trajectories(quick_file):
         data = TaskData.from_dataset(sub, "train")
         assert data.counts.tolist() == [sum(int(tid[n] == t) for n in rows) for t in data.task_ids]
     assert ds.n_trajectories == len(ck)  # the original is untouched
+    # per_checkpoint: the first n trajectories (file order) of each (task, checkpoint), as a loop counts them
+    for first, per in [(0, 1), (300, 1), (0, 2), (0, 5)]:
+        sub = ds.with_checkpoints(first, 0, per)
+        seen, rows = {}, []
+        for n in range(ds.n_trajectories):
+            if ck[n] >= first:
+                key = (int(tid[n]), int(ck[n]))
+                seen[key] = seen.get(key, 0) + 1
+                if seen[key] <= per:
+                    rows.append(n)
+        assert 0 < len(rows) and (len(rows) < ds.n_trajectories) == (per < 2 or first > 0)  # n_traj is 2 here
+        for k, v in ds.trajectories.items():
+            np.testing.assert_array_equal(sub.trajectories[k], v[rows])
+    assert ds.with_checkpoints(0, 0, 1).n_trajectories == len(set(zip(tid.tolist(), ck.tolist()))) < len(ck)
+    with pytest.raises(ConfigError, match="'data_traj_per_checkpoint' must be >= 0"):
+        make_train_config("point-robot", data_traj_per_checkpoint=-1)
     with pytest.raises(ConfigError, match=r"'data_first_checkpoint' = 500.* leave 100 of 100 tasks.*200, 300, 400"):
         ds.with_checkpoints(500)
     with pytest.raises(ConfigError, match="'data_last_checkpoint' = 300 is below 'data_first_checkpoint' = 400"):

@@ -416,6 +416,17 @@ def test_a_run_on_a_checkpoint_range_trains_and_meta_tests_on_that_range_only(da
     with pytest.raises(ConfigError, match="leave .* tasks without trajectories"):
         Trainer(_cfg(data_file, data_first_checkpoint=int(ck.max()) + 1), str(tmp_path / "bad"))
     assert not os.path.exists(tmp_path / "bad" / "config.json")
+    # data_traj_per_checkpoint: the first trajectory of each task and checkpoint; run.json and the meta-test's
+    # data (agent.load_run_data) say so
+    from tcmrl.agent import load_run_data
+
+    one = Trainer(_cfg(data_file, steps=2, data_traj_per_checkpoint=1), str(tmp_path / "one"))
+    n_ck = len(np.unique(ck))
+    assert one.data.counts.tolist() == [n_ck] * len(one.data.task_ids)
+    one.fit(progress=False)
+    summ = json.load(open(tmp_path / "one" / "run.json"))["data"]["summary"]
+    assert summ["traj_per_checkpoint"] == 1 and "checkpoints" not in summ
+    assert load_run_data(str(tmp_path / "one"), one.cfg).n_trajectories == n_ck * ds.n_tasks
 
 
 def test_resume_refuses_a_dataset_with_other_content(data_file, tmp_path):

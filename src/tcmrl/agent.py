@@ -196,12 +196,12 @@ def resolve_data(run_dir: str, cfg: TrainConfig, override: str | None = None) ->
 
 
 def load_run_data(run_dir: str, cfg: TrainConfig, override: str | None = None):
-    """The dataset the run trained on, as it trained on it: its file (``resolve_data``) and its checkpoint range
-    (``data_first_checkpoint``, ``data_last_checkpoint``)."""
+    """The dataset the run trained on, as it trained on it: its file (``resolve_data``) and its part
+    (``data_first_checkpoint``, ``data_last_checkpoint``, ``data_traj_per_checkpoint``)."""
     from tcmrl.data import load
 
     ds = load(resolve_data(run_dir, cfg, override), family=cfg.family)
-    return ds.with_checkpoints(cfg.data_first_checkpoint, cfg.data_last_checkpoint)
+    return ds.with_checkpoints(*cfg.data_selection)
 
 
 def read_split(run_dir: str, cfg: TrainConfig) -> dict:

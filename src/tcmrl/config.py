@@ -40,6 +40,9 @@ class TrainConfig:
     # trajectories are 62-100% flipped or stalled (docs/data.md). Meta-testing reads the run's data the same way
     data_first_checkpoint: int = 0
     data_last_checkpoint: int = 0
+    # of those, only the first N trajectories of each task and checkpoint (0 = all): the same behaviour policies
+    # with less data, to tell the amount of data from its quality (session 19)
+    data_traj_per_checkpoint: int = 0
     seed: int = 0
     steps: int = 50_000  # gradient steps (paper: 50k point robot, 40k cheetah, 100k most, 200k ant)
     preset: str = ""  # name in PRESETS applied before overrides ("" = none)
@@ -119,6 +122,11 @@ class TrainConfig:
     def m(self):
         """The method's config (shorthand for ``method_config``)."""
         return self.method_config
+
+    @property
+    def data_selection(self) -> tuple[int, int, int]:
+        """The part of its dataset the run trains on: ``Dataset.with_checkpoints`` arguments (all 0: all)."""
+        return self.data_first_checkpoint, self.data_last_checkpoint, self.data_traj_per_checkpoint
 
 
 # Per-family defaults of the backbone (SPEC §3; steps from the paper's H.2). A method's own per-family
@@ -353,7 +361,7 @@ def check(cfg: TrainConfig) -> None:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
     for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
               "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden", "data_first_checkpoint",
-              "data_last_checkpoint"):
+              "data_last_checkpoint", "data_traj_per_checkpoint"):
         if getattr(cfg, k) < 0:
             raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
     if cfg.data_last_checkpoint and cfg.data_last_checkpoint < cfg.data_first_checkpoint:

@@ -165,7 +165,7 @@ class Trainer:
             warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units (AMX or "
                           "AVX512-BF16), so its matmuls run in exact float32", stacklevel=2)
         ds = dataset if dataset is not None else load(cfg.data, family=cfg.family)
-        self.dataset = ds = ds.with_checkpoints(cfg.data_first_checkpoint, cfg.data_last_checkpoint)
+        self.dataset = ds = ds.with_checkpoints(*cfg.data_selection)
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
         if self.family.test_tasks != ds.split.get("test_tasks"):
             raise ConfigError(f"{cfg.data}: the dataset's test split differs from family '{cfg.family}' "
@@ -228,6 +228,7 @@ class Trainer:
                     "family": ds.family, "profile": ds.profile, "avg_return": float(ds.returns().mean()),
                     **({"checkpoints": [cfg.data_first_checkpoint, cfg.data_last_checkpoint]}
                        if cfg.data_first_checkpoint or cfg.data_last_checkpoint else {}),
+                    **({"traj_per_checkpoint": cfg.data_traj_per_checkpoint} if cfg.data_traj_per_checkpoint else {}),
                     **({"written_on": ds.meta["cpu"]} if ds.meta.get("cpu") else {})},
                     start={"matmul_precision": self.matmul_precision_effective})
         except BaseException:

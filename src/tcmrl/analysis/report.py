@@ -659,7 +659,8 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
     rows: dict = {}
     for r in ctx.runs:
         d, rec = r["cfg"]["data"], r["info"].get("data", {})
-        ck = (r["cfg"].get("data_first_checkpoint", 0), r["cfg"].get("data_last_checkpoint", 0))
+        ck = tuple(r["cfg"].get(k, 0) for k in ("data_first_checkpoint", "data_last_checkpoint",
+                                                 "data_traj_per_checkpoint"))
         key = (rec.get("fingerprint") or d, ck)  # a checkpoint range is other data from the same file
         if key in rows:
             rows[key]["n"] += 1
@@ -672,7 +673,8 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
             family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
         else:
             continue
-        part = f", checkpoints {ck[0]}..{ck[1] or 'last'}" if any(ck) else ""
+        part = (f", checkpoints {ck[0]}..{ck[1] or 'last'}" if any(ck[:2]) else "") + (
+            f", {ck[2]} trajectories per checkpoint and task" if ck[2] else "")
         rows[key] = dict(family=family, name=os.path.basename(d), profile=profile + part, avg=avg, n=1,
                          fp=rec.get("fingerprint"), cpu=((summ or {}).get("written_on") or {}).get("capability"))
     names = Counter(name for name, _ in {(v["name"], v["fp"]) for v in rows.values()})  # contents per file name

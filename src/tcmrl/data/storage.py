@@ -83,13 +83,21 @@ class Dataset:
         sel = {"train": ~self.is_test, "test": self.is_test, "all": np.ones_like(self.is_test)}[split]
         return np.flatnonzero(sel)
 
-    def with_checkpoints(self, first: int = 0, last: int = 0) -> Dataset:
+    def with_checkpoints(self, first: int = 0, last: int = 0, per_checkpoint: int = 0) -> Dataset:
         """This dataset with only the trajectories of behaviour checkpoints ``first <= checkpoint_id <= last``
-        (0: no bound; both 0: self). Every task must keep some (a ConfigError naming the two config fields)."""
-        if not first and not last:
+        (0: no bound), and of those only the first ``per_checkpoint`` (in file order) of each task and
+        checkpoint (0: all); all three 0: self. Every task must keep some (a ConfigError naming the config
+        fields)."""
+        if not first and not last and not per_checkpoint:
             return self
         ck = self.trajectories["checkpoint_id"]
         keep = (ck >= first) & ((ck <= last) if last else True)
+        if per_checkpoint:  # rank of each trajectory within its (task, checkpoint) group, in file order
+            group = self.trajectories["task_id"].astype(np.int64) * (int(ck.max()) + 1) + ck
+            order = np.argsort(group, kind="stable")
+            rank = np.empty(len(group), np.int64)
+            rank[order] = np.arange(len(group)) - np.searchsorted(group[order], group[order])
+            keep &= rank < per_checkpoint
         kept = np.unique(self.trajectories["task_id"][keep])
         if len(kept) < self.n_tasks:
             have = ", ".join(str(int(c)) for c in np.unique(ck))
