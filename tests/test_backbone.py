@@ -175,6 +175,56 @@ def test_one_policy_forward_per_step_same_numbers_as_a_forward_per_sample():
         assert torch.equal(p.grad, q.grad)
 
 
+def test_fresh_dual_batches_train_d_on_each_batch_in_turn():
+    """``dual_batches = "fresh"`` (CSRO's _optimize_c): D's step k trains on RL batch k (the step's own, then
+    the extra ones, same tasks and contexts), each with a policy sample at its own states, as a hand loop does;
+    the SAC losses stay on the step's batch. "same" ignores nothing it is given: without extra batches the two
+    forms are one."""
+    import copy
+
+    from tcmrl.optim import Adam
+    from tcmrl.rl import BRACSAC
+    from tcmrl.rl.brac_sac import rl_inputs
+
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", dual_iters=3, dual_batches="fresh")
+    torch.manual_seed(1)
+    B, n, obs, act, z = 3, 8, 5, 2, 4
+
+    def batch():
+        return {"obs": torch.randn(B, n, obs), "next_obs": torch.randn(B, n, obs),
+                "act": torch.rand(B, n, act) * 2 - 1, "rew": torch.randn(B, n),
+                "term": (torch.rand(B, n) < 0.1).float()}
+
+    rl, extra = batch(), [batch(), batch()]
+    c_task = torch.tanh(torch.randn(B, z))
+    ac = ActorCritic(obs, act, z, 16, 2, cfg.alpha_init)
+    ref = copy.deepcopy(ac)
+    g = torch.Generator().manual_seed(3)
+    loss, logs = BRACSAC(ac, cfg).losses(rl, c_task, g, dual_extra=extra)
+
+    g_ref = torch.Generator().manual_seed(3)
+    opt_ref = Adam(ref.dual.parameters(), cfg.dual_lr)
+    for b in [rl, *extra]:
+        sc_k, _, _, a_k, _, _ = rl_inputs(b, c_task)
+        with torch.no_grad():
+            pi_k = ref.pi(sc_k, generator=g_ref)[0]
+        loss_d, div = ref.dual_loss(sc_k, a_k, pi_k, cfg, g_ref)
+        opt_ref.zero_grad()
+        loss_d.backward()
+        opt_ref.step()
+    sc, sc2, _, a, r, term = rl_inputs(rl, c_task)
+    loss_ref, _ = ref.losses(sc, a, r, sc2, term, cfg, True, g_ref)
+    for p, q in zip(ac.dual.parameters(), ref.dual.parameters()):
+        assert torch.equal(p, q)
+    assert loss.item() == loss_ref.item() and logs["divergence"].item() == div.item()
+    # the same D steps on the step's batch only (the "same" form) end elsewhere
+    same = copy.deepcopy(ref)
+    BRACSAC(same, cfg).losses(rl, c_task, torch.Generator().manual_seed(3))
+    assert not all(torch.equal(p, q) for p, q in zip(same.dual.parameters(), ac.dual.parameters()))
+    with pytest.raises(ConfigError, match="dual_batches"):
+        make_train_config("cheetah-vel", "tcmrl", dual_batches="new")
+
+
 def test_encoder_output_bounded_and_sizes_configurable():
     cfg = make_train_config("point-robot", "tcmrl", enc_hidden=200, enc_layers=3)
     enc = ContextEncoder.from_config(cfg, 2, 2)

@@ -87,12 +87,14 @@ def test_ablation_switches_remove_losses(data_file, tmp_path):
 needs_bf16 = pytest.mark.skipif(not bf16_matmul_supported(), reason="no bf16 matmul units on this CPU")
 
 
-@pytest.mark.parametrize("precision,brac", [("ieee", False), ("ieee", True),
-                                            pytest.param("bf16", False, marks=needs_bf16)])
-def test_resume_gives_identical_results(data_file, tmp_path, precision, brac):
-    # brac=True: the dual critic, its fresh policy samples, its penalty's mixing draws and alpha resume too
+@pytest.mark.parametrize("precision,brac,dual_batches", [("ieee", False, "same"), ("ieee", True, "same"),
+                                                         ("ieee", True, "fresh"),
+                                                         pytest.param("bf16", False, "same", marks=needs_bf16)])
+def test_resume_gives_identical_results(data_file, tmp_path, precision, brac, dual_batches):
+    # brac=True: the dual critic, its fresh policy samples, its penalty's mixing draws and alpha resume too;
+    # "fresh": and the RL batches of D's later steps (drawn from the trainer's generator)
     cfg = lambda steps: _cfg(data_file, steps=steps, checkpoint_every=20, matmul_precision=precision,  # noqa: E731
-                             brac=brac)
+                             brac=brac, dual_batches=dual_batches)
     full = Trainer(cfg(40), str(tmp_path / "full"))
     full.fit(progress=False)
     part = Trainer(cfg(40), str(tmp_path / "part"))
@@ -113,6 +115,29 @@ def test_resume_gives_identical_results(data_file, tmp_path, precision, brac):
     assert [r["step"] for r in fa] == [r["step"] for r in fb]
     assert [r["loss_q"] for r in fa] == [r["loss_q"] for r in fb]
     assert part.step == 27
+
+
+def test_fresh_dual_batches_are_drawn_for_the_step_tasks(data_file, tmp_path, monkeypatch):
+    """``dual_batches = "fresh"``: each step hands the backbone dual_iters - 1 more RL batches of the step's
+    tasks (their rows of the data), shaped as its own; "same" hands none."""
+    for mode, n_extra in (("fresh", 2), ("same", 0)):
+        tr = Trainer(_cfg(data_file, steps=1, brac=True, dual_iters=3, dual_batches=mode), str(tmp_path / mode))
+        seen, orig = [], tr.backbone.losses
+
+        def spy(rl, c, g, grad_to_q=False, dual_extra=()):
+            seen.append((rl, list(dual_extra)))
+            return orig(rl, c, g, grad_to_q, dual_extra=dual_extra)
+
+        rows, sample = [], tr.data.sample_transitions
+        monkeypatch.setattr(tr.backbone, "losses", spy)
+        monkeypatch.setattr(tr.data, "sample_transitions", lambda r, *a: rows.append(list(r)) or sample(r, *a))
+        tr.train_step()
+        rl, extra = seen[0]
+        assert len(extra) == n_extra and len(rows) == 1 + n_extra
+        assert all(r == rows[0] for r in rows)  # the step's tasks, in its order
+        for b in extra:
+            assert {k: v.shape for k, v in b.items()} == {k: v.shape for k, v in rl.items()}
+            assert not torch.equal(b["obs"], rl["obs"])
 
 
 def test_resume_may_change_the_runtime_fields(data_file, tmp_path):

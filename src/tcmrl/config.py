@@ -25,6 +25,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "enc_out": ("tanh", "linear", "l2"),
     "enc_noise": ("none", "learned_var"),
     "backbone": ("brac_sac", "td3bc"),
+    "dual_batches": ("same", "fresh"),
 }
 
 
@@ -83,6 +84,9 @@ class TrainConfig:
     dual_penalty: float = 5.0  # "kl": weight of E[max(|D(s, a_mix)| - 1, 0)^2], a_mix between beta's and pi's actions
     dual_fresh_samples: bool = True  # a new policy sample for each of the dual_iters steps (False: one shared)
     dual_iters: int = 3  # c_iter
+    # "same": D's dual_iters steps all use the step's RL batch; "fresh": steps 2..dual_iters each draw a new
+    # RL batch of the same tasks and contexts, as CSRO's _optimize_c does (sample_sac per call; session 19)
+    dual_batches: str = "same"
     dual_lr: float = 1e-4
     dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
     train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not

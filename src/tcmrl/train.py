@@ -280,7 +280,9 @@ class Trainer:
         if method_loss.requires_grad:  # (a method whose encoder is frozen after pretraining has no loss here)
             method_loss.backward()
         c_rl, grad_to_q = self.method.rl_context(batch)  # (E7) default: c_task, detached
-        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q)
+        extra = [self.data.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng)  # D's own batches
+                 for _ in range(self.cfg.dual_iters - 1)] if self.cfg.dual_batches == "fresh" else []
+        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra)
         rl_loss.backward()
         self.opt.step()
         self.backbone.after_step(rl_logs)

@@ -18,7 +18,9 @@ Divergence (``divergence``):
              L_D = -D̂ + dual_penalty * E[max(|D(s, a_mix)| - 1, 0)^2],  a_mix = u a + (1 - u) ã, u ~ U(0, 1)
     "kl-exp" D̂ = E_pi[D(s, ã)] - E_beta[exp(D(s, a) - 1)],  L_D = -D̂  (the Fenchel dual; sessions 1-3)
     D takes ``dual_iters`` Adam steps per gradient step, each on a fresh ã (``dual_fresh_samples``); the samples
-    of D and of the actor loss share one policy forward (pi is the same network throughout D's steps).
+    of D and of the actor loss share one policy forward (pi is the same network throughout D's steps). With
+    ``dual_batches = "fresh"`` steps 2..dual_iters train on RL batches of their own (same tasks and contexts),
+    as CSRO's _optimize_c does, each with a policy sample at its own states.
 Alpha (``alpha_optim``):
     "sgd"   alpha_raw <- alpha_raw + alpha_lr * (D̂ - target_divergence), alpha_lr = 1 (CSRO): a plain
             gradient step on alpha_raw * (target - D̂); clipped to [0, alpha_max] only where it is used.
@@ -148,16 +150,20 @@ class ActorCritic(nn.Module):
                 loss = loss + cfg.dual_gp * (torch.relu(grad.norm(dim=-1) - 1.0) ** 2).mean()
         return loss, est.detach()
 
-    def update_dual(self, sc, a_beta, cfg, opt, generator=None, a_pi=None, dist=None) -> torch.Tensor:
+    def update_dual(self, sc, a_beta, cfg, opt, generator=None, a_pi=None, dist=None, extra=()) -> torch.Tensor:
         """``dual_iters`` steps of D; each draws a fresh policy sample unless ``a_pi`` is given, from ``dist``
-        (``pi_dist(sc)``, detached) when given: D's steps leave the policy unchanged. Returns D̂."""
+        (``pi_dist(sc)``, detached) when given: D's steps leave the policy unchanged. ``extra``: the
+        ``(sc, a_beta)`` of steps 2, 3, ... (``dual_batches = "fresh"``), each with a policy sample of its own
+        states. Returns D̂ (of the last step)."""
         div = None
-        for _ in range(cfg.dual_iters):
-            a_k = a_pi
+        for k in range(cfg.dual_iters):
+            sc_k, a_beta_k, a_k, dist_k = sc, a_beta, a_pi, dist
+            if 0 < k <= len(extra):
+                (sc_k, a_beta_k), a_k, dist_k = extra[k - 1], None, None
             if a_k is None:
                 with torch.no_grad():
-                    a_k = self.pi(sc, generator=generator, dist=dist)[0]
-            loss_d, div = self.dual_loss(sc, a_beta, a_k, cfg, generator)
+                    a_k = self.pi(sc_k, generator=generator, dist=dist_k)[0]
+            loss_d, div = self.dual_loss(sc_k, a_beta_k, a_k, cfg, generator)
             opt.zero_grad(set_to_none=True)
             loss_d.backward()
             opt.step()
@@ -224,23 +230,26 @@ class BRACSAC:
         return self.ac.act(sc, deterministic=True)
 
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
-               grad_to_q: bool = False) -> tuple[torch.Tensor, dict]:
+               grad_to_q: bool = False, dual_extra=()) -> tuple[torch.Tensor, dict]:
         """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z).
 
         The RL losses never train the context, unless ``grad_to_q`` (E7: the method's ``rl_context``): then
-        L_Q alone sees it live (CORRO's attention, ANOLE's embedding table), V, pi and D detached."""
+        L_Q alone sees it live (CORRO's attention, ANOLE's embedding table), V, pi and D detached.
+        ``dual_extra``: RL batches of the same tasks for D's later steps (``dual_batches = "fresh"``)."""
         cfg, ac = self.cfg, self.ac
         sc, sc2, sc_q, a, r, term = rl_inputs(rl, c_task, grad_to_q)
+        extra = [(x[0], x[3]) for x in (rl_inputs(b, c_task) for b in dual_extra)]
         logs, pi_out = {}, None
         self._div = None
         if cfg.brac or cfg.train_dual_without_brac:
             dist = ac.pi_dist(sc)  # one policy forward serves every sample of this step: D's steps leave pi as it is
             if cfg.dual_fresh_samples:
-                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, dist=tuple(x.detach() for x in dist))
+                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, dist=tuple(x.detach() for x in dist),
+                                           extra=extra)
                 pi_out = ac.pi(sc, generator=generator, dist=dist)  # drawn after D's samples, as the actor's own
             else:  # one policy sample serves D and the actor loss (sessions 1-3)
                 pi_out = ac.pi(sc, generator=generator, dist=dist)
-                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=pi_out[0].detach())
+                self._div = ac.update_dual(sc, a, cfg, self.opt_dual, generator, a_pi=pi_out[0].detach(), extra=extra)
             logs["divergence"] = self._div
         loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out, sc_q)
         logs.update(rl_logs)
