@@ -128,13 +128,30 @@ def test_fresh_policy_sample_for_each_dual_step(monkeypatch):
     assert not calls  # the shared-sample form (sessions 1-3) draws none
 
 
+def _hand_dual_steps(ref, batches, c_task, cfg, g):
+    """D's steps written out, one per RL batch, each on a policy sample at its states (one forward a sample, as
+    sessions 4-13 ran it): the reference the backbone's update_dual is held to. Returns the last D̂."""
+    from tcmrl.optim import Adam
+    from tcmrl.rl.brac_sac import rl_inputs
+
+    opt = Adam(ref.dual.parameters(), cfg.dual_lr)
+    for b in batches:
+        sc_k, _, _, a_k, _, _ = rl_inputs(b, c_task)
+        with torch.no_grad():
+            pi_k = ref.pi(sc_k, generator=g)[0]
+        loss_d, div = ref.dual_loss(sc_k, a_k, pi_k, cfg, g)
+        opt.zero_grad()
+        loss_d.backward()
+        opt.step()
+    return div
+
+
 def test_one_policy_forward_per_step_same_numbers_as_a_forward_per_sample():
     """The dual critic's fresh samples and the actor's share one forward of the policy network (it does not
     change during D's steps): D's parameters and the SAC losses equal, bit for bit, those of the form that ran
     the policy once per sample (sessions 4-13), which is written out here as the reference."""
     import copy
 
-    from tcmrl.optim import Adam
     from tcmrl.rl import BRACSAC
     from tcmrl.rl.brac_sac import rl_inputs
 
@@ -155,15 +172,8 @@ def test_one_policy_forward_per_step_same_numbers_as_a_forward_per_sample():
     assert len(forwards) == 1  # was 1 + dual_iters
 
     g_ref = torch.Generator().manual_seed(3)
-    opt_ref = Adam(ref.dual.parameters(), cfg.dual_lr)
+    div = _hand_dual_steps(ref, [rl] * cfg.dual_iters, c_task, cfg, g_ref)
     sc, sc2, _, a, r, term = rl_inputs(rl, c_task)
-    for _ in range(cfg.dual_iters):
-        with torch.no_grad():
-            a_k = ref.pi(sc, generator=g_ref)[0]
-        loss_d, div = ref.dual_loss(sc, a, a_k, cfg, g_ref)
-        opt_ref.zero_grad()
-        loss_d.backward()
-        opt_ref.step()
     loss_ref, logs_ref = ref.losses(sc, a, r, sc2, term, cfg, True, g_ref)
     assert loss.item() == loss_ref.item() and logs["divergence"].item() == div.item()
     assert {k: v.item() for k, v in logs_ref.items()} == {k: logs[k].item() for k in logs_ref}
@@ -182,7 +192,6 @@ def test_fresh_dual_batches_train_d_on_each_batch_in_turn():
     forms are one."""
     import copy
 
-    from tcmrl.optim import Adam
     from tcmrl.rl import BRACSAC
     from tcmrl.rl.brac_sac import rl_inputs
 
@@ -203,15 +212,7 @@ def test_fresh_dual_batches_train_d_on_each_batch_in_turn():
     loss, logs = BRACSAC(ac, cfg).losses(rl, c_task, g, dual_extra=extra)
 
     g_ref = torch.Generator().manual_seed(3)
-    opt_ref = Adam(ref.dual.parameters(), cfg.dual_lr)
-    for b in [rl, *extra]:
-        sc_k, _, _, a_k, _, _ = rl_inputs(b, c_task)
-        with torch.no_grad():
-            pi_k = ref.pi(sc_k, generator=g_ref)[0]
-        loss_d, div = ref.dual_loss(sc_k, a_k, pi_k, cfg, g_ref)
-        opt_ref.zero_grad()
-        loss_d.backward()
-        opt_ref.step()
+    div = _hand_dual_steps(ref, [rl, *extra], c_task, cfg, g_ref)
     sc, sc2, _, a, r, term = rl_inputs(rl, c_task)
     loss_ref, _ = ref.losses(sc, a, r, sc2, term, cfg, True, g_ref)
     for p, q in zip(ac.dual.parameters(), ref.dual.parameters()):
