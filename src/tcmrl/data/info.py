@@ -43,12 +43,11 @@ def summary(ds: Dataset) -> dict:
 def _overridden(ds: Dataset) -> dict:
     """The config fields of the file that differ from its profile's (``--set``): the profile's note, which
     ``tcmrl data info`` prints, describes the profile, not these."""
-    from tcmrl.data.collect import PROFILES, CollectConfig
+    from tcmrl.data.collect import PROFILES, make_config
 
-    base = PROFILES.get(ds.family, {}).get(ds.profile)
-    if base is None:
+    if ds.profile not in PROFILES.get(ds.family, {}):
         return {}
-    ref = dataclasses.asdict(CollectConfig(family=ds.family, profile=ds.profile, **base))
+    ref = dataclasses.asdict(make_config(ds.family, ds.profile))
     return {k: v for k, v in ds.config.items() if k in ref and k != "note" and ref[k] != v}
 
 
