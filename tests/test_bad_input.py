@@ -37,6 +37,10 @@ def ctx(tmp_path_factory):
                                                   "methods": ["focal"], "seeds": [0], "overrides": {"hidden": "abc"}}))
     (d / "grid-axis.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
                                                   "methods": ["tcmrl"], "seeds": [0], "axes": {"K": [16, 2.5]}}))
+    for name, fields in (("grid-variant", {"methods": ["focal", "tcmrl"], "variants": ["ful"]}),
+                         ("grid-family", {"families": ["cheetah"]}), ("grid-seed", {"seeds": [0, "1"]})):
+        (d / f"{name}.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
+                                                    "methods": ["tcmrl"], "seeds": [0], **fields}))
     (d / "junk.h5").write_bytes(os.urandom(4096))
     trunc = d / "trunc.h5"
     trunc.write_bytes(open(data, "rb").read()[:5000])
@@ -125,6 +129,10 @@ CASES = [  # (argv, a piece of the one-line message)
     (["sweep", "{d}/notjson.json"], "cannot read the grid file"),
     (["sweep", "{d}/grid-type.json"], "field 'hidden' must be int"),
     (["sweep", "{d}/grid-axis.json"], "field 'K' must be int"),
+    (["sweep", "{d}/grid-variant.json"], "no method of the grid has variant 'ful' (choose from full, no-back"),
+    (["sweep", "--plan", "{d}/grid-variant.json"], "no method of the grid has variant 'ful'"),
+    (["sweep", "{d}/grid-family.json"], "'families': unknown family 'cheetah' (choose from point-robot"),
+    (["sweep", "{d}/grid-seed.json"], "'seeds' must be a list of integers"),
     (TRAIN + ["--set", "torch_threads=-1"], "'torch_threads' must be >= 0"),
     (TRAIN + ["--set", "eval_every=-5"], "'eval_every' must be >= 0"),
     (TRAIN + ["--set", "explore_steps=-7"], "'explore_steps' must be >= -1"),

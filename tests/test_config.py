@@ -1,12 +1,13 @@
 """The typed override parser: ``--set``, grid overrides and saved configs go through one coercion."""
 
 import json
+import pathlib
 import subprocess
 import sys
 
 import pytest
 
-from tcmrl.config import coerce, load_config, make_train_config
+from tcmrl.config import FAMILY_DEFAULTS, coerce, load_config, make_train_config
 from tcmrl.data import make_config
 from tcmrl.errors import ConfigError
 
@@ -81,6 +82,41 @@ def test_grid_overrides_are_checked(tmp_path):
                                     "overrides": over}))
         with pytest.raises(ConfigError, match=message):
             load_grid(str(path))
+
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+GRIDS = sorted((REPO / "grids").glob("*.json"))
+
+
+@pytest.mark.parametrize("grid", GRIDS, ids=[g.stem for g in GRIDS])
+def test_every_committed_grid_builds_its_trials_configs(grid):
+    """A typo in a committed grid would otherwise surface hours later, in a lane."""
+    from tcmrl.sweep import load_grid, trials
+
+    g = load_grid(str(grid))
+    ts = trials(g)
+    assert len(ts) >= len(g["seeds"]) * len(g["families"])
+    for t in ts:
+        over = {**t["overrides"], **({"steps": t["steps"]} if t["steps"] else {})}
+        cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=t["data"] or "", seed=t["seed"],
+                                **over)
+        assert (cfg.family, cfg.method, cfg.seed) == (t["family"], t["method"], t["seed"])
+        assert all(getattr(cfg, k, getattr(cfg.method_config, k, None)) == v for k, v in over.items())
+
+
+def test_the_queue_names_committed_grids_and_dataset_entries():
+    """Every job of grids/queue-next.txt is a grid file or a scripts/make_datasets.sh entry."""
+    script = (REPO / "scripts" / "make_datasets.sh").read_text()
+    jobs = [w for line in (REPO / "grids" / "queue-next.txt").read_text().splitlines()
+            if line.strip() and not line.lstrip().startswith("#") for w in line.split()]
+    assert jobs
+    for w in jobs:
+        if w.startswith("cpu:"):
+            assert w[4:] in ("AVX2", "AVX512"), w
+        elif w.startswith("data:"):
+            assert w[5:] in FAMILY_DEFAULTS or f"{w[5:]})" in script, w  # a family, or an entry of its own
+        else:
+            assert (REPO / "grids" / f"{w}.json").is_file(), w
 
 
 @pytest.mark.parametrize("out,message", [("/proc/nope", "No such file"), ("/etc/hostname", "not a directory")])

@@ -66,8 +66,21 @@ def load_grid(path: str) -> dict:
     from tcmrl.config import TrainConfig, split_fields
     from tcmrl.methods import get_method
 
-    for m in grid["methods"]:  # unknown methods and wrongly typed overrides are refused before anything runs
-        cls = get_method(m)
+    from tcmrl.config import FAMILY_DEFAULTS
+
+    for f in grid["families"]:
+        if f not in FAMILY_DEFAULTS:
+            raise ConfigError(f"{path}: grid field 'families': unknown family '{f}' (choose from "
+                              f"{', '.join(FAMILY_DEFAULTS)})")
+    if not all(isinstance(s, int) and not isinstance(s, bool) for s in grid["seeds"]):
+        raise ConfigError(f"{path}: grid field 'seeds' must be a list of integers")
+    classes = [get_method(m) for m in grid["methods"]]
+    for v in grid["variants"]:  # a variant is one method's: one no method of the grid has would run nothing
+        if not any(v in cls.variants for cls in classes):
+            names = sorted({n for cls in classes for n in cls.variants})
+            raise ConfigError(f"{path}: grid field 'variants': no method of the grid has variant '{v}' "
+                              f"(choose from {', '.join(names)})")
+    for cls in classes:  # unknown methods and wrongly typed overrides are refused before anything runs
         split_fields(cls, grid["overrides"], f"{path}: grid field 'overrides'", lenient=True)
         known = cls.field_names() | set(TrainConfig.__dataclass_fields__)
         for k, values in grid["axes"].items():
