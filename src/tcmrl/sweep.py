@@ -63,10 +63,8 @@ def load_grid(path: str) -> dict:
     if not isinstance(grid["out"], str) or not grid["out"]:
         raise ConfigError(f"{path}: grid field 'out' must be a directory path")
     grid.setdefault("data", {})
-    from tcmrl.config import TrainConfig, split_fields
+    from tcmrl.config import FAMILY_DEFAULTS, TrainConfig, split_fields
     from tcmrl.methods import get_method
-
-    from tcmrl.config import FAMILY_DEFAULTS
 
     for f in grid["families"]:
         if f not in FAMILY_DEFAULTS:
