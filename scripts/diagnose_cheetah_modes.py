@@ -112,7 +112,9 @@ def critic_table(agent, cfg, ids, goals, w: dict, m: torch.Tensor, ctx: torch.Te
     policy's action and of a policy sample; the "kl" divergence term of the deterministic action (its share of
     the actor loss: clip(alpha) * D̂(s, a_det), Eq. of rl/brac_sac.py); and the distance of a_det from the data.
     Q(a_det) below Q(a_data) means the actor has not climbed its own critic (the divergence holds it back);
-    above, that the critic itself ranks the policy's (non-running) action over the data's."""
+    above, that the critic itself ranks the policy's (non-running) action over the data's. The last columns are
+    the two pulls on the actor at a_det: |d min-Q / da| and clip(alpha) |d D̂ / da| (the actor descends
+    -Q + clip(alpha) D̂), and the cosine of dQ/da with -dD̂/da (1: both pull the same way; session 20)."""
     import torch.nn.functional as F
 
     ac = agent.ac
@@ -126,14 +128,23 @@ def critic_table(agent, cfg, ids, goals, w: dict, m: torch.Tensor, ctx: torch.Te
     div = -F.softplus(dual(w["act"])) + torch.log(F.softplus(dual(a_det)) + 1e-8) + 1.0
     alpha = float(ac.alpha_used(cfg))
     dist = (a_det - w["act"]).norm(dim=-1)
+    with torch.enable_grad():  # per-state gradients: each state's terms depend on its own action only
+        a = a_det.detach().requires_grad_(True)
+        g_q = torch.autograd.grad(ac.q(sc.reshape(-1, sc.shape[-1]), a.reshape(-1, a.shape[-1])).min(0).values.sum(),
+                                  a)[0]
+        g_d = torch.autograd.grad(torch.log(F.softplus(dual(a)) + 1e-8).sum(), a)[0]
+    cos = F.cosine_similarity(g_q, -g_d, dim=-1)
     mean_of = lambda x: ((x * m).sum((1, 2)) / m.sum((1, 2))).cpu().numpy()  # noqa: E731
-    rows = {k: mean_of(v) for k, v in (*q.items(), ("div", div), ("dist", dist))}
+    rows = {k: mean_of(v) for k, v in (*q.items(), ("div", div), ("dist", dist), ("gq", g_q.norm(dim=-1)),
+                                        ("gd", alpha * g_d.norm(dim=-1)), ("cos", cos))}
     lines = [f"critic on the tasks' own offline states (alpha {alpha:.0f}): task, v*, Q(s, a_data), Q(s, a_det), "
-             "Q(s, a_sample), Q(a_det) - Q(a_data), alpha * D̂(s, a_det), |a_det - a_data|"]
+             "Q(s, a_sample), Q(a_det) - Q(a_data), alpha * D̂(s, a_det), |a_det - a_data|, |dQ/da|, "
+             "alpha |dD̂/da|, cos(dQ/da, -dD̂/da) at a_det"]
     for k, (t, g) in enumerate(zip(ids, goals)):
         lines.append(f"  task {int(t):3d} v*={g:4.2f} | {rows['data'][k]:8.1f} {rows['det'][k]:8.1f} "
                      f"{rows['sample'][k]:8.1f} | {rows['det'][k] - rows['data'][k]:+7.1f} | "
-                     f"{alpha * rows['div'][k]:7.1f} | {rows['dist'][k]:5.2f}")
+                     f"{alpha * rows['div'][k]:7.1f} | {rows['dist'][k]:5.2f} | {rows['gq'][k]:8.2f} "
+                     f"{rows['gd'][k]:8.2f} {rows['cos'][k]:+5.2f}")
     return lines
 
 

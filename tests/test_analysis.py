@@ -725,13 +725,13 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     lines = critic_table(agent, agent.cfg, [7, 8], [0.5, 2.5], w, mask, ctx)
     ac, alpha = agent.ac, float(agent.ac.alpha_used(agent.cfg).detach())
     for k in range(2):
-        qd, qa, divs, dists = [], [], [], []
+        qd, qa, divs, dists, gq, gd, cs = [], [], [], [], [], [], []
         for j in range(2):
             for t in range(5):
                 if not mask[k, j, t]:
                     continue
                 sc = torch.cat([w["obs"][k, j, t], ctx[k, j]])[None]
-                a_det = torch.tanh(ac.pi_dist(sc)[0])
+                a_det = torch.tanh(ac.pi_dist(sc)[0]).detach()
                 with torch.no_grad():
                     qd.append(float(ac.q(sc, w["act"][k, j, t][None]).min(0).values))
                     qa.append(float(ac.q(sc, a_det).min(0).values))
@@ -740,10 +740,19 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
                     divs.append(float(-torch.nn.functional.softplus(d_b)
                                       + torch.log(torch.nn.functional.softplus(d_p) + 1e-8) + 1))
                 dists.append(float((a_det[0] - w["act"][k, j, t]).norm()))
+                a = a_det.detach().requires_grad_(True)
+                g1 = torch.autograd.grad(ac.q(sc, a).min(0).values.sum(), a)[0][0]
+                g2 = torch.autograd.grad(torch.log(torch.nn.functional.softplus(ac.dual(torch.cat([sc, a], -1)))
+                                                   + 1e-8).sum(), a)[0][0]
+                gq.append(float(g1.norm()))
+                gd.append(alpha * float(g2.norm()))
+                cs.append(float(g1 @ -g2 / (g1.norm() * g2.norm())))
         cells = lines[1 + k].split("|")
         q_data, q_det = (float(x) for x in cells[1].split()[:2])
         assert abs(q_data - np.mean(qd)) < 0.051 and abs(q_det - np.mean(qa)) < 0.051
         assert abs(float(cells[3]) - alpha * np.mean(divs)) < 0.051 and abs(float(cells[4]) - np.mean(dists)) < 0.006
+        g_q, g_d, cos = (float(x) for x in cells[5].split())
+        assert abs(g_q - np.mean(gq)) < 0.006 and abs(g_d - np.mean(gd)) < 0.006 and abs(cos - np.mean(cs)) < 0.006
     res = str(tmp_path / "r" / "eval" / "results.json")  # --results: the OOD return split by goal velocity
     evaluate_run(str(tmp_path / "r"), splits=("test",), eval_seeds=1)
     r = json.load(open(res))["ood"]
