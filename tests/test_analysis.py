@@ -540,6 +540,7 @@ def test_report_adds_the_best_of_corros_negative_generators(tmp_path):
     assert "| point-robot | best of full, rr: rr | 2 | -5.25" in md
     # Table 2 has the `full` row and, beside the paper's CORRO cell, the better variant's row
     from tcmrl.analysis.report import ReportContext, table2_returns_section
+    from tcmrl.config import make_train_config
 
     for r in runs:
         r["res"]["step"] = 10
@@ -608,6 +609,35 @@ def test_table9_has_a_row_per_dataset_content_and_says_when_one_name_has_two():
     rows = table9_datasets_section(ReportContext(runs=[run("aa" * 32, -151.69), fewer], main={}, out_dir=""))
     assert ("| cheetah-vel | cheetah-vel-fast.h5 (fast, 10 trajectories per checkpoint and task) | -140.00 | -138.29 "
             "| 1 |") in rows
+
+
+def test_table2_gives_runs_on_other_data_a_row_each(tmp_path):
+    """Runs of one method on another dataset content or another part of one file are other experiments: Table 2
+    shows each with its own mean (not pooled as seeds), and one content with several seeds stays one row."""
+    from tcmrl.analysis.report import ReportContext, table2_returns_section
+    from tcmrl.config import make_train_config
+
+    def run(seed, ret, fp, **part):
+        cfg = make_train_config("cheetah-vel", "tcmrl", data="datasets/cheetah-vel-fast.h5", seed=seed, **part)
+        res = {"step": 10000, "ood": {"return": ret, "random_policy_return": -349.0},
+               "id": {"return": ret + 1, "random_policy_return": -349.0}}
+        return {"cfg": json.loads(cfg.to_json()), "config": cfg, "res": res, "info": {"data": {"fingerprint": fp}},
+                "variant": "full", "default_swept": True}
+
+    same = [run(0, -150.0, "aa" * 32), run(1, -170.0, "aa" * 32)]
+    md = table2_returns_section(ReportContext(runs=same, main={("cheetah-vel", "tcmrl"): same}, out_dir=str(tmp_path)))
+    assert sum(ln.startswith("| cheetah-vel | tcmrl | 2 | 10000 | -160.00") for ln in md) == 1
+    assert not any("a row each here" in ln for ln in md)
+    rs = [*same, run(1, -100.0, "aa" * 32, data_first_checkpoint=12000), run(1, -120.0, "bb" * 32),
+          run(2, -200.0, "aa" * 32, data_traj_per_checkpoint=10)]
+    md = table2_returns_section(ReportContext(runs=rs, main={("cheetah-vel", "tcmrl"): rs}, out_dir=str(tmp_path)))
+    rows = {ln.split(" | ")[1]: ln.split(" | ")[2:5] for ln in md if ln.startswith("| cheetah-vel | tcmrl")}
+    assert rows == {"tcmrl [cheetah-vel-fast.h5, content aaaaaaaa]": ["2", "10000", "-160.00 ± 127.06 (2 seeds)"],
+                    "tcmrl [cheetah-vel-fast.h5, checkpoints 12000..last]": ["1", "10000", "-100.00 (1 seed)"],
+                    "tcmrl [cheetah-vel-fast.h5, content bbbbbbbb]": ["1", "10000", "-120.00 (1 seed)"],
+                    "tcmrl [cheetah-vel-fast.h5, 10 trajectories per checkpoint and task]":
+                        ["1", "10000", "-200.00 (1 seed)"]}
+    assert any("a row each here" in ln for ln in md)
 
 
 def test_table1_beside_the_paper_orders_every_measured_method():

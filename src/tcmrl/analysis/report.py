@@ -357,7 +357,7 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
     """Table 2: the main comparison (each method's full variant at its default swept fields) beside the paper."""
     main, out_dir, md = ctx.main, ctx.out_dir, []
     paper = {(r["family"], r["split"], r["method"]): (r["mean"], r["ci95"]) for r in table2_returns()}
-    rows, tested_as = [], False
+    rows, tested_as, split_by_data = [], False, False
     md += ["## Table 2: meta-test returns", "",
            "| family | method | seeds | steps | OOD (ours) | OOD (paper) | ID (ours) | ID (paper) "
            "| random policy (OOD) | offline-context OOD / ID |",
@@ -369,7 +369,13 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
         if why:  # the method cannot be run faithfully here: say why instead of printing a number
             md.append(f"| {family} | {method} | {len(rs)} | | n/a: {why} | {pf(p_ood)} | n/a | {pf(p_id)} | | |")
             continue
-        md.append(_table2_row(family, method, rs, p_ood, p_id, rows))
+        by_data = _by_data(rs)
+        if len(by_data) > 1:  # runs on other data are other experiments, not seeds: a row each
+            split_by_data = True
+            for label, rd in by_data:
+                md.append(_table2_row(family, f"{method} [{label}]", rd, p_ood, p_id, rows))
+        else:
+            md.append(_table2_row(family, method, rs, p_ood, p_id, rows))
         cls = get_method(method)
         have = _variant_runs(ctx.runs, family, method, cls.best_of_variants)
         if len(have) > 1:  # the paper's row of this method: the better of its variants (CORRO, App. I.2)
@@ -381,6 +387,9 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
             md.append(_table2_row(family, f"{method} ({v}, meta-test only)", rv, p_ood, p_id, rows))
     md += _paper_only_rows(sorted({f for f, _ in main}), {paper_name(m) for _, m in main})
     md += _difference_notes(main)
+    if split_by_data:
+        md += ["- A method's runs on other data (another dataset content, checkpoint range or trajectories per "
+               "checkpoint) have a row each here, labelled [file, part kept]; the tables below pool them."]
     n_seeds = sorted({len(r["res"].get("eval_seeds", [0])) for rs in main.values() for r in rs})
     md += ["", f"A run's return is the mean over {' or '.join(map(str, n_seeds))} evaluation seed(s) "
            "(`tcmrl evaluate --eval-seeds`)" + ("; the runs differ in this, so compare them with care."
@@ -650,6 +659,36 @@ def _threads_cell(rs: list[dict]) -> str:
     return ", ".join(cells + ["?"] * (None in ts))
 
 
+DATA_PART_FIELDS = ("data_first_checkpoint", "data_last_checkpoint", "data_traj_per_checkpoint")
+
+
+def data_key(r: dict) -> tuple:
+    """What a run trained on: its dataset's content (run.json's fingerprint, else the path) and the part of it kept
+    (checkpoint range, trajectories per checkpoint): runs that differ here are not seeds of one experiment."""
+    return (r.get("info", {}).get("data", {}).get("fingerprint") or r["cfg"].get("data", ""),
+            tuple(r["cfg"].get(k, 0) for k in DATA_PART_FIELDS))
+
+
+def _data_part(ck: tuple) -> str:
+    return (f", checkpoints {ck[0]}..{ck[1] or 'last'}" if any(ck[:2]) else "") + (
+        f", {ck[2]} trajectories per checkpoint and task" if ck[2] else "")
+
+
+def _by_data(rs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """The runs grouped by ``data_key``, each group labelled by file name, part kept and (where one name has two
+    contents) the content's first 8 hex digits; in the order first seen."""
+    groups: dict = {}
+    for r in rs:
+        groups.setdefault(data_key(r), []).append(r)
+    names = Counter((os.path.basename(rs_[0]["cfg"].get("data", "")), k[1]) for k, rs_ in groups.items())
+    out = []
+    for (content, ck), g in groups.items():
+        name = os.path.basename(g[0]["cfg"].get("data", ""))
+        tag = f", content {str(content)[:8]}" if names[(name, ck)] > 1 else ""
+        out.append((name + _data_part(ck) + tag, g))
+    return out
+
+
 def table9_datasets_section(ctx: ReportContext) -> list[str]:
     """Table 9: the average return of the datasets the runs used, one row per dataset content (run.json's
     fingerprint). One file name with two contents means the runs used two collections of one profile (remade on
@@ -659,9 +698,8 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
     rows: dict = {}
     for r in ctx.runs:
         d, rec = r["cfg"]["data"], r["info"].get("data", {})
-        ck = tuple(r["cfg"].get(k, 0) for k in ("data_first_checkpoint", "data_last_checkpoint",
-                                                 "data_traj_per_checkpoint"))
-        key = (rec.get("fingerprint") or d, ck)  # a checkpoint range is other data from the same file
+        key = data_key(r)  # a checkpoint range is other data from the same file
+        ck = key[1]
         if key in rows:
             rows[key]["n"] += 1
             continue
@@ -673,9 +711,7 @@ def table9_datasets_section(ctx: ReportContext) -> list[str]:
             family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
         else:
             continue
-        part = (f", checkpoints {ck[0]}..{ck[1] or 'last'}" if any(ck[:2]) else "") + (
-            f", {ck[2]} trajectories per checkpoint and task" if ck[2] else "")
-        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile + part, avg=avg, n=1,
+        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile + _data_part(ck), avg=avg, n=1,
                          fp=rec.get("fingerprint"), cpu=((summ or {}).get("written_on") or {}).get("capability"))
     names = Counter(name for name, _ in {(v["name"], v["fp"]) for v in rows.values()})  # contents per file name
     t9 = table9_dataset_returns()
