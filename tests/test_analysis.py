@@ -638,6 +638,12 @@ def test_table2_gives_runs_on_other_data_a_row_each(tmp_path):
                     "tcmrl [cheetah-vel-fast.h5, 10 trajectories per checkpoint and task]":
                         ["1", "10000", "-200.00 (1 seed)"]}
     assert any("a row each here" in ln for ln in md)
+    other = run(1, -130.0, "cc" * 32)  # one file name in another folder: the folder names it
+    other["cfg"]["data"] = "datasets/n50/cheetah-vel-fast.h5"
+    md = table2_returns_section(ReportContext(runs=[same[0], other], main={("cheetah-vel", "tcmrl"): [same[0], other]},
+                                              out_dir=str(tmp_path)))
+    assert {ln.split(" | ")[1] for ln in md if ln.startswith("| cheetah-vel | tcmrl")} == {
+        "tcmrl [datasets/cheetah-vel-fast.h5]", "tcmrl [n50/cheetah-vel-fast.h5]"}
 
 
 def test_table1_beside_the_paper_orders_every_measured_method():

@@ -680,10 +680,18 @@ def _by_data(rs: list[dict]) -> list[tuple[str, list[dict]]]:
     groups: dict = {}
     for r in rs:
         groups.setdefault(data_key(r), []).append(r)
-    names = Counter((os.path.basename(rs_[0]["cfg"].get("data", "")), k[1]) for k, rs_ in groups.items())
+    paths = {os.path.normpath(g[0]["cfg"].get("data", "")) for g in groups.values()}
+    short = Counter(os.path.basename(p) for p in paths)  # one file name in two folders: name the folder too
+
+    def shown(path: str) -> str:
+        path = os.path.normpath(path)
+        base = os.path.basename(path)
+        return base if short[base] < 2 else os.path.join(os.path.basename(os.path.dirname(path)), base)
+
+    names = Counter((shown(rs_[0]["cfg"].get("data", "")), k[1]) for k, rs_ in groups.items())
     out = []
     for (content, ck), g in groups.items():
-        name = os.path.basename(g[0]["cfg"].get("data", ""))
+        name = shown(g[0]["cfg"].get("data", ""))
         tag = f", content {str(content)[:8]}" if names[(name, ck)] > 1 else ""
         out.append((name + _data_part(ck) + tag, g))
     return out
