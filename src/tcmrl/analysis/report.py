@@ -680,18 +680,14 @@ def _by_data(rs: list[dict]) -> list[tuple[str, list[dict]]]:
     groups: dict = {}
     for r in rs:
         groups.setdefault(data_key(r), []).append(r)
-    paths = {os.path.normpath(g[0]["cfg"].get("data", "")) for g in groups.values()}
-    short = Counter(os.path.basename(p) for p in paths)  # one file name in two folders: name the folder too
-
-    def shown(path: str) -> str:
-        path = os.path.normpath(path)
-        base = os.path.basename(path)
-        return base if short[base] < 2 else os.path.join(os.path.basename(os.path.dirname(path)), base)
-
-    names = Counter((shown(rs_[0]["cfg"].get("data", "")), k[1]) for k, rs_ in groups.items())
+    paths = {k: os.path.normpath(g[0]["cfg"].get("data", "")) for k, g in groups.items()}
+    short = Counter(os.path.basename(p) for p in set(paths.values()))  # one file name in two folders: name the folder
+    shown = {k: os.path.join(os.path.basename(os.path.dirname(p)), os.path.basename(p))
+             if short[os.path.basename(p)] > 1 else os.path.basename(p) for k, p in paths.items()}
+    names = Counter((shown[k], k[1]) for k in groups)
     out = []
     for (content, ck), g in groups.items():
-        name = shown(g[0]["cfg"].get("data", ""))
+        name = shown[(content, ck)]
         tag = f", content {str(content)[:8]}" if names[(name, ck)] > 1 else ""
         out.append((name + _data_part(ck) + tag, g))
     return out
