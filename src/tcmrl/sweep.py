@@ -72,6 +72,9 @@ def load_grid(path: str) -> dict:
                               f"{', '.join(FAMILY_DEFAULTS)})")
     if not all(isinstance(s, int) and not isinstance(s, bool) for s in grid["seeds"]):
         raise ConfigError(f"{path}: grid field 'seeds' must be a list of integers")
+    steps = grid.get("steps")
+    if steps is not None and not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+        raise ConfigError(f"{path}: grid field 'steps' must be an integer >= 1, got {steps!r}")
     classes = [get_method(m) for m in grid["methods"]]
     for v in grid["variants"]:  # a variant is one method's: one no method of the grid has would run nothing
         if not any(v in cls.variants for cls in classes):
