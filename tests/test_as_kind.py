@@ -1,0 +1,68 @@
+"""scripts/as_kind.sh (a larger CPU on AVX2 kernels) and scripts/kernel_probe.py (fingerprints of the kernels)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PROBE = [sys.executable, os.path.join(ROOT, "scripts", "kernel_probe.py")]
+AS_KIND = ["bash", os.path.join(ROOT, "scripts", "as_kind.sh")]
+
+# The probe on the machines whose datasets the kept runs (evidence/inflight/) trained on. A machine whose
+# as_kind-capped probe matches an entry of its kind, vendor and versions remakes those files bit for bit (as far as
+# the probe sees; a resume still checks the dataset's fingerprint). Add an entry from a machine of a new kind:
+# `bash scripts/as_kind.sh KIND .venv/bin/python scripts/kernel_probe.py` (or the plain probe for its own kind).
+RECORDED = [
+    {"where": "session 23: AMD EPYC (Zen 3), native AVX2; the Walker, Ant and cheetah-seed-1 files",
+     "kind": "AVX2", "vendor": "AuthenticAMD",
+     "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
+     "hashes": {"backward": "8e15081a3d117387", "elementwise": "2fe65f37933f508c", "matmul": "21f7a915c16006fc",
+                "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
+]
+NATIVE = torch.backends.cpu.get_cpu_capability()
+
+
+def probe(*prefix, env=None) -> dict:
+    out = subprocess.run([*prefix, *PROBE], capture_output=True, text=True, env={**os.environ, **(env or {})},
+                         cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+@pytest.mark.skipif(NATIVE != "AVX2", reason=f"an AVX2 machine's check (this one runs {NATIVE} kernels)")
+def test_as_kind_avx2_changes_nothing_on_an_avx2_machine():
+    assert probe(*AS_KIND, "AVX2") == probe()
+
+
+def test_the_probe_sees_a_change_of_kernels():
+    """ATen's scalar kernels instead of the native vectorised ones change torch's fingerprints (the probe is not
+    blind to what as_kind changes), and leave MuJoCo's and NumPy's alone."""
+    native, default = probe(), probe(env={"ATEN_CPU_CAPABILITY": "default"})
+    assert default["kind"] == "DEFAULT" != native["kind"]
+    assert default["hashes"]["elementwise"] != native["hashes"]["elementwise"]
+    assert default["hashes"]["torch_random"] != native["hashes"]["torch_random"]
+    assert default["hashes"]["mujoco"] == native["hashes"]["mujoco"]
+
+
+def test_avx2_kernels_here_match_the_recorded_ones_of_this_kind_of_machine():
+    capped = subprocess.run([*AS_KIND, "AVX2", "true"], capture_output=True, text=True)
+    if capped.returncode:
+        pytest.skip(f"this CPU cannot run AVX2 kernels: {capped.stderr.strip()}")
+    got = probe(*AS_KIND, "AVX2")
+    same = [r for r in RECORDED if (r["kind"], r["vendor"], r["versions"]) == (got["kind"], got["vendor"],
+                                                                              got["versions"])]
+    if not same:
+        pytest.skip(f"no fingerprints recorded for {got['kind']} kernels on {got['vendor']} with {got['versions']}")
+    assert got["bf16_matmul"] is False  # an AVX2 machine has no bf16 units: bf16 runs there are exact float32
+    assert got["hashes"] == same[0]["hashes"], f"as_kind AVX2 does not reproduce {same[0]['where']}"
+
+
+@pytest.mark.parametrize("args, word", [(["AVX9", "true"], "KIND must be AVX2"), (["AVX2"], "no command"),
+                                        ([], "KIND must be AVX2")])
+def test_as_kind_refuses_bad_input_in_one_line(args, word):
+    out = subprocess.run([*AS_KIND, *args], capture_output=True, text=True)
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and word in out.stderr, out.stderr
