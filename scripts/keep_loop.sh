@@ -21,7 +21,9 @@ budget=${KEEP_BUDGET_MIB:-200}
 round() {
   local root
   for root in runs/*/; do
-    [ -n "$(find "$root" -name checkpoint.pt -print -quit 2>/dev/null)" ] && bash scripts/keep_inflight.sh "${root%/}"
+    if [ -n "$(find "$root" -name checkpoint.pt -print -quit 2>/dev/null)" ]; then
+      bash scripts/keep_inflight.sh "${root%/}" || echo "keep_loop: keep_inflight.sh failed for ${root%/} (the other roots are kept)"
+    fi
   done
   if [ -z "$(git status --porcelain --untracked-files=all -- evidence/inflight)" ]; then
     echo "keep_loop: $(date -u +%FT%TZ) nothing new in evidence/inflight"
