@@ -27,23 +27,13 @@ def _h(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
-def cpu_vendor() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("vendor_id"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def probe() -> dict:
     import mujoco
     import numpy as np
     import torch
 
     from tcmrl.nets import bf16_matmul_supported
+    from tcmrl.provenance import cpuinfo_field
 
     torch.set_num_threads(1)
     g = torch.Generator().manual_seed(0)
@@ -70,7 +60,7 @@ def probe() -> dict:
         states.append(data.qpos.copy())
     return {
         "kind": torch.backends.cpu.get_cpu_capability(),
-        "vendor": cpu_vendor(),
+        "vendor": cpuinfo_field("vendor_id", platform.processor() or "unknown"),
         "versions": {"torch": torch.__version__, "numpy": np.__version__, "mujoco": mujoco.__version__},
         "bf16_matmul": bf16_matmul_supported(),
         "hashes": {"torch_random": _h(*(t.numpy() for t in rand)), "matmul": _h(*(t.numpy() for t in mats)),

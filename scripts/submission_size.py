@@ -44,20 +44,19 @@ def blob_sizes(shas: list[str]) -> dict[str, int]:
 def committed_diff_bytes(base: str) -> int:
     """Patch text of every text change in base..HEAD, plus old + new size of every binary change."""
     text = len(git("log", "-p", "--no-color", "--format=", f"{base}..HEAD"))
-    binary: list[tuple[str, str]] = []  # (commit, path) of binary changes
-    commit = ""
-    for line in git("log", "--numstat", "--format=@%H", "--no-renames", f"{base}..HEAD").decode().splitlines():
+    # one listing gives each commit's raw lines (old and new blob of a path) and numstat lines ("-\t-\tpath": binary)
+    out = git("log", "--raw", "--numstat", "--no-abbrev", "--no-renames", "--format=@%H", f"{base}..HEAD").decode()
+    blobs: dict[str, tuple[str, str]] = {}
+    shas: list[str] = []
+    for line in out.splitlines() + ["@"]:
         if line.startswith("@"):
-            commit = line[1:]
+            blobs = {}
+        elif line.startswith(":"):  # ":100644 100644 OLD NEW M\tpath"
+            meta, path = line.split("\t", 1)
+            old, new = meta.split()[2:4]
+            blobs[path] = (old, new)
         elif line.startswith("-\t-\t"):
-            binary.append((commit, line[4:]))
-    shas = []
-    for c, path in binary:
-        for rev in (f"{c}^", c):
-            try:
-                shas.append(git("rev-parse", f"{rev}:{path}").decode().strip())
-            except subprocess.CalledProcessError:  # added or deleted in that commit
-                pass
+            shas.extend(blobs.get(line[4:], ()))
     sizes = blob_sizes(shas)
     return text + sum(sizes.get(s, 0) for s in shas)
 
@@ -89,6 +88,7 @@ def pending_bytes(paths: list[str]) -> tuple[int, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.error = lambda msg: (print(f"submission_size: {msg}", file=sys.stderr), sys.exit(2))  # one line, exit 2
     ap.add_argument("--base", help="the session's landed commit (default: the file logs/landed-base)")
     ap.add_argument("--with", dest="paths", nargs="+", default=[], metavar="PATH",
                     help="also count committing the working tree's changes under these paths")

@@ -38,13 +38,17 @@ def cpu_kind() -> dict:
     within one class: an AVX2 machine remakes another dataset than an AVX-512 one (docs/data.md)."""
     import torch
 
-    model = platform.processor()
+    return {"model": cpuinfo_field("model name", platform.processor()),
+            "capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def cpuinfo_field(name: str, default: str = "unknown") -> str:
+    """A field of /proc/cpuinfo ("model name", "vendor_id", ...), or ``default`` where there is none."""
     try:
         with open("/proc/cpuinfo") as fh:
-            model = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), model)
+            return next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith(name)), default)
     except OSError:
-        pass
-    return {"model": model, "capability": torch.backends.cpu.get_cpu_capability()}
+        return default
 
 
 def provenance() -> dict:
