@@ -376,6 +376,59 @@ def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path,
     assert "one grid at a time" in capsys.readouterr().err and tiny["steps"] == 6
 
 
+def test_sweep_plan_times_an_untimed_trial_on_the_nearest_runs(tiny_sweep, tmp_path):
+    """A trial without a checkpoint or timed sibling seeds is estimated at the rate of the same family/method under
+    another root (a 40k grid beside the 10k one), else of the family's other methods, and the note names them;
+    a running sibling's checkpoint counts as timed; a family with no timed run anywhere has no estimate."""
+    import shutil
+
+    from tcmrl.sweep import plan
+
+    out, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    roots = tmp_path / "runs"
+
+    def summary(run, seconds, step):
+        os.makedirs(run, exist_ok=True)
+        (run / "train_summary.json").write_text(json.dumps({"train_time_s": seconds, "step": step}))
+
+    summary(roots / "v2" / "point-robot" / "focal-full" / "seed0", 30.0, 10)  # 3 s a step
+    summary(roots / "v2" / "point-robot" / "focal-full" / "seed1", 50.0, 10)  # 5 s a step
+    tc = roots / "v2" / "point-robot" / "tcmrl-full" / "seed3"
+    os.makedirs(tc)  # a run in training: its checkpoint's time is its rate
+    shutil.copy(os.path.join(next(r for r in runs if "tcmrl" in r), "checkpoint.pt"), tc / "checkpoint.pt")
+    ck = torch.load(tc / "checkpoint.pt", weights_only=True)
+    ck_rate = ck["train_time"] / ck["step"]
+
+    def grid(root, methods, families=("point-robot",), seeds=(1,)):
+        return {"out": str(root), "families": list(families), "methods": methods, "seeds": list(seeds),
+                "steps": 100, "data": {f: data for f in families}, "overrides": {}, "variants": ["full"]}
+
+    rows = {r["run"]: r for r in plan([_grid(grid(roots / "v2-40k", ["focal", "tcmrl"]), tmp_path)])}
+    focal = str(roots / "v2-40k" / "point-robot" / "focal-full" / "seed1")
+    tcmrl = str(roots / "v2-40k" / "point-robot" / "tcmrl-full" / "seed1")
+    assert rows[focal]["hours_left"] == pytest.approx(100 * 4.0 / 3600)  # the mean of the other root's two seeds
+    assert f"estimate timed on {roots / 'v2' / 'point-robot' / 'focal-full' / 'seed0'}" in rows[focal]["note"]
+    assert rows[tcmrl]["hours_left"] == pytest.approx(100 * ck_rate / 3600)  # same trial, other root, in training
+    assert str(tc) in rows[tcmrl]["note"]
+    shutil.rmtree(tc)  # now the family's TCMRL is untimed: the other method's rate stands in, named
+    row = next(r for r in plan([_grid(grid(roots / "v2-40k", ["tcmrl"]), tmp_path)]) if r["run"] == tcmrl)
+    assert row["hours_left"] == pytest.approx(100 * 4.0 / 3600) and "focal-full" in row["note"]
+    sib = next(r for r in plan([_grid(grid(roots / "v2", ["focal"], seeds=(2,)), tmp_path)]))
+    assert sib["hours_left"] == pytest.approx(100 * 4.0 / 3600) and "estimate timed" not in sib["note"]
+    far = next(r for r in plan([_grid(grid(roots / "v3", ["focal"], families=("sparse-point-robot",)), tmp_path)]))
+    assert far["hours_left"] is None  # no timed run of the family anywhere
+
+
+def _grid(spec: dict, tmp_path) -> dict:
+    """A grid as ``load_grid`` reads it from a file."""
+    from tcmrl.sweep import load_grid
+
+    path = tmp_path / f"grid-{abs(hash(json.dumps(spec, sort_keys=True)))}.json"
+    path.write_text(json.dumps(spec))
+    return load_grid(str(path))
+
+
 def test_report_names_config_differences_within_a_cell():
     from tcmrl.analysis.report import config_differences
 

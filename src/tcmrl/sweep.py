@@ -157,19 +157,50 @@ def _last_step(path: str) -> int | None:
     return _last_metrics_of(path).get("step")
 
 
-def _seconds_per_step(run: str) -> float | None:
-    """Mean training seconds per step of the seeds beside ``run`` (same family/method/variant) that wrote a
-    ``train_summary.json`` (at the end of any ``fit``)."""
-    parent = os.path.dirname(run)
-    rates = []
-    for d in sorted(os.listdir(parent)) if os.path.isdir(parent) else []:
-        try:
-            with open(os.path.join(parent, d, "train_summary.json")) as fh:
-                s = json.load(fh)
-            rates.append(float(s["train_time_s"]) / int(s["step"]))
-        except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
-            continue
-    return sum(rates) / len(rates) if rates else None
+def _timed_rate(d: str) -> float | None:
+    """Training seconds per step of the run in ``d``: its ``train_summary.json`` (written at the end of any
+    ``fit``), else its checkpoint's training time (a run still in training); None if it has neither."""
+    try:
+        with open(os.path.join(d, "train_summary.json")) as fh:
+            s = json.load(fh)
+        return float(s["train_time_s"]) / int(s["step"])
+    except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+        pass
+    ck = _checkpoint_summary(d)
+    return ck["train_time"] / ck["step"] if ck and "error" not in ck and ck["step"] and ck["train_time"] else None
+
+
+def _seconds_per_step(run: str) -> tuple[float, str] | None:
+    """Mean training seconds per step for a run without a checkpoint of its own, and what it was timed on
+    (``"seeds"`` or one run's path), from the nearest runs that have one: (1) its sibling seeds (same root,
+    family, method and variant), else (2) the same family, method and variant under another root beside it
+    (``runs/v2-40k/...`` is timed on ``runs/v2/...``), else (3) the same family with another method or
+    variant under any of those roots. Tiers 2-3 are a planning figure only: another budget, another machine
+    or method (FOCAL steps cost less than TCMRL's) may run at another rate, so the plan names the run used."""
+    import glob
+
+    mv_dir = os.path.dirname(run)
+    fam_dir = os.path.dirname(mv_dir)
+    roots = os.path.dirname(os.path.dirname(fam_dir)) or "."
+    family, mv = os.path.basename(fam_dir), os.path.basename(mv_dir)
+    me = os.path.abspath(run)
+    tiers = [sorted(glob.glob(os.path.join(glob.escape(mv_dir), "*"))),
+             sorted(glob.glob(os.path.join(glob.escape(roots), "*", family, mv, "*"))),
+             sorted(glob.glob(os.path.join(glob.escape(roots), "*", family, "*", "*")))]
+    seen: set[str] = {me}
+    for k, dirs in enumerate(tiers):
+        timed = []
+        for d in dirs:
+            if os.path.abspath(d) in seen or not os.path.isdir(d):
+                continue
+            seen.add(os.path.abspath(d))
+            rate = _timed_rate(d)
+            if rate:
+                timed.append((d, rate))
+        if timed:
+            basis = "seeds" if k == 0 else ", ".join(d for d, _ in timed[:2]) + (" ..." if len(timed) > 2 else "")
+            return sum(r for _, r in timed) / len(timed), basis
+    return None
 
 
 def trial_state(t: dict) -> dict:
@@ -178,8 +209,9 @@ def trial_state(t: dict) -> dict:
     (trained, not meta-tested), ``pretraining`` / ``partial`` (a checkpoint to resume from), ``failed``
     (``error.log`` newer than the checkpoint; ``other data`` if it says the resume was refused on a remade
     dataset), ``not started``. ``hours_left``: the remaining RL steps at this run's own mean rate (its
-    checkpoint's training time), else at its finished sibling seeds' rate; pretraining time left is not
-    estimated."""
+    checkpoint's training time), else at the rate of the nearest timed runs (``_seconds_per_step``: sibling
+    seeds, then the same trial under another root, then the family's other methods; the note names the run
+    for the last two); pretraining time left is not estimated."""
     from tcmrl.files import RunLock
     from tcmrl.train import evaluated_at
 
@@ -190,7 +222,8 @@ def trial_state(t: dict) -> dict:
     ck = _checkpoint_summary(run)
     if ck and "error" in ck:
         return {**out, "state": "failed", "note": f"checkpoint unreadable: {ck['error']}"}
-    rate = ck["train_time"] / ck["step"] if ck and ck["step"] else _seconds_per_step(run)
+    own = (ck["train_time"] / ck["step"], "own") if ck and ck["step"] else None
+    rate, basis = own or _seconds_per_step(run) or (None, "")
     if ck:
         out["step"] = ck["step"]
         if ck["step"] >= steps:
@@ -217,8 +250,10 @@ def trial_state(t: dict) -> dict:
         out.update(state="running", step=logged or out["step"], note=note)
     if out["hours_left"] is None and rate:
         out["hours_left"] = (steps - out["step"]) * rate / 3600
+        if basis not in ("own", "seeds"):
+            out["note"] = "; ".join(filter(None, [out["note"], f"estimate timed on {basis}"]))
     if out["state"] == "not started" and t["data"] and not os.path.exists(t["data"]):
-        out["note"] = f"dataset {t['data']} not made yet"
+        out["note"] = "; ".join(filter(None, [f"dataset {t['data']} not made yet", out["note"]]))
     return out
 
 
@@ -262,7 +297,8 @@ def format_plan(rows: list[dict]) -> list[str]:
     known = sum(r["hours_left"] or 0.0 for r in todo)
     unknown = sum(r["hours_left"] is None for r in todo)
     lines.append(f"{len(rows) - len(todo)}/{len(rows)} done; {len(todo)} to run: {known:.1f} core-hours of RL "
-                 f"steps estimated" + (f", {unknown} without an estimate (no finished seed to time)" if unknown else "")
+                 "steps estimated" + (f", {unknown} without an estimate (no timed run of the family)" if unknown
+                                      else "")
                  + "; pretraining and meta-testing not included")
     return lines
 
