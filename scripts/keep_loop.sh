@@ -11,6 +11,7 @@
 # Usage (one per session, beside the lanes; logs/landed-base written at the session's start):
 #   setsid nohup bash scripts/keep_loop.sh > logs/keep.out 2>&1 < /dev/null &
 #   KEEP_ONCE=1 bash scripts/keep_loop.sh     (one round now, e.g. at the stop)
+#   KEEP_FINISHED=1 (passed on to keep_inflight.sh) also keeps finished runs' last checkpoints, to extend them later
 set -euo pipefail
 cd "$(dirname "$0")/.."
 every=${KEEP_EVERY:-3600}

@@ -1,5 +1,6 @@
 """Meta-training and meta-testing: shared harness for every method, resume, CLI, learning."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -517,6 +518,18 @@ def test_keep_inflight_carries_a_run_across_a_machine_restart(data_file, tmp_pat
     for (k, v), (_, w) in zip(full.ac.state_dict().items(), resumed.ac.state_dict().items()):
         assert torch.equal(v, w), k
     train_and_evaluate(cfg, str(run), offline=False)
+    env = {**os.environ, "KEEP_FINISHED": "1"}  # a finished run kept so that a longer grid can extend it
+    out = subprocess.run(["bash", script, str(runs), str(ev)], check=True, capture_output=True, text=True, env=env)
+    assert "0 run(s) in training" in out.stdout and "1 finished one(s) kept" in out.stdout
+    shutil.rmtree(fresh)
+    shutil.copytree(ev / "inflight" / "v2", fresh)
+    longer = Trainer(dataclasses.replace(cfg, steps=8), str(fresh / "point-robot" / "tcmrl-full" / "seed0"),
+                     resume=True)
+    assert longer.step == 6  # extended from its last checkpoint, not from step 0
+    longer.release()
+    bad = subprocess.run(["bash", script, str(runs), str(ev)], capture_output=True, text=True,
+                         env={**os.environ, "KEEP_FINISHED": "yes"})
+    assert bad.returncode == 2 and "KEEP_FINISHED must be 0 or 1" in bad.stderr and kept.exists()
     assert "0 run(s) in training" in keep() and not kept.exists()
 
 
