@@ -576,6 +576,59 @@ def test_midrun_eval_meta_tests_a_copy_and_archives_its_results(data_file, tmp_p
     assert again.returncode == 2 and "exists already" in again.stderr
 
 
+def test_plot_midrun_tabulates_and_draws_each_checkpoint_meta_test(data_file, tmp_path, capsys):
+    """``tcmrl plot --midrun DIR``: one table row per step-N/ that scripts/midrun_eval.sh wrote (the mean and the
+    per-seed OOD returns, both protocols, ID), the run's dataset mean, the random policy and the paper's Table 2
+    cell (read here by a plain scan of the CSV), and a figure; a folder without meta-tests or with two runs' is
+    one line and exit 2."""
+    import csv
+    import shutil
+
+    from tcmrl.cli import main
+    from tcmrl.paper import __file__ as paper_init
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = tmp_path / "runs" / "point-robot" / "tcmrl-full" / "seed0"
+    env = {**os.environ, "MIDRUN_DIR": str(tmp_path / "midrun")}
+    midrun = lambda: subprocess.run(["bash", os.path.join(root, "scripts", "midrun_eval.sh"), str(run), "2"],  # noqa: E731
+                                    capture_output=True, text=True, env=env, check=True)
+    cfg = _cfg(data_file, steps=4, checkpoint_every=2, log_every=1, eval_every=0)
+    Trainer(cfg, str(run)).fit(stop_at=2, progress=False)
+    midrun()
+    Trainer(cfg, str(run), resume=True).fit(progress=False)
+    midrun()
+    d = tmp_path / "midrun" / "point-robot" / "tcmrl-full" / "seed0"
+    out = tmp_path / "m.png"
+    assert main(["plot", "--midrun", str(d), "--out", str(out)]) == 0 and out.stat().st_size > 0
+    text = capsys.readouterr().out
+    rows = [ln for ln in text.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
+    assert [ln.split(" | ")[0] for ln in rows] == ["| 2", "| 4"]
+    for step, line in zip((2, 4), rows):
+        res = json.load(open(d / f"step-{step}" / "eval" / "results.json"))
+        ood, iid = res["ood"], res["id"]
+        per_seed = " ".join(f"{v:.2f}" for v in ood["return_per_eval_seed"])
+        assert len(ood["return_per_eval_seed"]) == 2
+        assert line == (f"| {step} | **{ood['return']:.2f}** (2: {per_seed}) | {ood['offline_context_return']:.2f} | "
+                        f"{iid['return']:.2f} / {iid['offline_context_return']:.2f} |")
+    data_mean = json.load(open(run / "run.json"))["data"]["summary"]["avg_return"]
+    with open(os.path.join(os.path.dirname(paper_init), "table2-returns.csv")) as fh:
+        cell = next(r for r in csv.DictReader(ln for ln in fh if not ln.startswith("#"))
+                    if (r["family"], r["split"], r["method"]) == ("point-robot", "ood", "TCMRL"))
+    assert f"dataset mean {data_mean:.2f}" in text
+    assert f"paper Table 2 (OOD) {float(cell['mean']):.2f} ± {float(cell['ci95']):.2f}" in text
+    random = json.load(open(d / "step-4" / "eval" / "results.json"))["ood"]["random_policy_return"]
+    assert f"random policy (OOD) {random:.2f}" in text
+    (tmp_path / "empty").mkdir()
+    assert main(["plot", "--midrun", str(tmp_path / "empty"), "--out", str(out)]) == 2
+    other = tmp_path / "mixed"
+    shutil.copytree(d, other)
+    res_path = other / "step-4" / "eval" / "results.json"
+    res_path.write_text(json.dumps({**json.load(open(res_path)), "seed": 1}))
+    assert main(["plot", "--midrun", str(other), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "no step-N/eval/results.json" in err[0] and "different runs" in err[1]
+
+
 @pytest.mark.parametrize("script", ["keep_inflight.sh", "archive_runs.sh"])
 def test_evidence_scripts_refuse_an_unwritable_destination(script, tmp_path):
     """An EVIDENCE_DIR that cannot be written (here: below a plain file, which stops root too) is one line naming

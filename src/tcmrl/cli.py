@@ -276,8 +276,13 @@ def cmd_report(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from tcmrl.analysis.curves import plot_curves
+    from tcmrl.analysis.curves import format_midrun, plot_curves, plot_midrun
 
+    if args.midrun:
+        for d, rows in plot_midrun(args.runs, args.out).items():
+            print("\n".join(format_midrun(d, rows)) + "\n")
+        print(f"wrote {args.out}")
+        return 0
     summary = plot_curves(args.runs, args.out, metric=args.metric)
     for (family, method, variant), (steps, mean, _, n) in sorted(summary.items()):
         print(f"{family} {method} ({variant}), {n} seed(s): {args.metric} {mean[-1]:.2f} at step {steps[-1]}")
@@ -510,6 +515,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     pl.add_argument("runs", nargs="+", help="run directories")
     pl.add_argument("--out", required=True, help="figure file (.png, .pdf, .svg)")
     pl.add_argument("--metric", default="eval/return_ood", help="a logged metric (default eval/return_ood)")
+    pl.add_argument("--midrun", action="store_true", help="the arguments are folders of checkpoint meta-tests "
+                    "(evidence/midrun/..., scripts/midrun_eval.sh): a table each and one panel each")
     pl.set_defaults(func=cmd_plot)
 
     sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")
