@@ -618,6 +618,10 @@ def test_plot_midrun_tabulates_and_draws_each_checkpoint_meta_test(data_file, tm
     assert f"paper Table 2 (OOD) {float(cell['mean']):.2f} ± {float(cell['ci95']):.2f}" in text
     random = json.load(open(d / "step-4" / "eval" / "results.json"))["ood"]["random_policy_return"]
     assert f"random policy (OOD) {random:.2f}" in text
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")  # an --out below a plain file cannot be written, even by root
+    assert main(["plot", "--midrun", str(d), "--out", str(blocker / "m.png")]) == 2 and blocker.read_text() == "x"
+    assert "cannot use as --out's folder" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(["plot", "--midrun", str(tmp_path / "empty"), "--out", str(out)]) == 2
     other = tmp_path / "mixed"

@@ -277,7 +277,9 @@ def cmd_report(args) -> int:
 
 def cmd_plot(args) -> int:
     from tcmrl.analysis.curves import format_midrun, plot_curves, plot_midrun
+    from tcmrl.files import ensure_dir
 
+    ensure_dir(os.path.dirname(os.path.abspath(args.out)), "--out's folder")  # before anything is read or drawn
     if args.midrun:
         for d, rows in plot_midrun(args.runs, args.out).items():
             print("\n".join(format_midrun(d, rows)) + "\n")
