@@ -853,3 +853,37 @@ def test_cheetah_modes_diagnostic_counts_flips_and_stalls_as_a_loop_does(tmp_pat
     assert f"v* >= 2: {x[v >= 2].mean():7.1f}" in split.stdout
     bad = subprocess.run([sys.executable, script, str(tmp_path / "nope")], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_save_figure_replaces_a_figure_whole_or_not_at_all(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tcmrl.files import save_figure
+
+    out = tmp_path / "fig.png"
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    assert save_figure(fig, str(out)) == str(out)
+    old = out.read_bytes()
+    assert old[:8] == b"\x89PNG\r\n\x1a\n" and not plt.get_fignums()
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [0, 1])
+
+    def half_then_fail(fh, **kw):  # a writer that dies after part of the file, as a full disk would
+        fh.write(b"\x89PNG half")
+        raise OSError("no space left on device")
+
+    fig.savefig = half_then_fail
+    with pytest.raises(OSError):
+        save_figure(fig, str(out))
+    assert out.read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fig.png"]
+    plt.close("all")
+
+    fig, _ = plt.subplots()
+    save_figure(fig, str(tmp_path / "fig.pdf"))
+    assert (tmp_path / "fig.pdf").read_bytes()[:5] == b"%PDF-"

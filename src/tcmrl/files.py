@@ -42,6 +42,17 @@ def atomic_open(path: str, mode: str = "w", **kw):
         yield fh
 
 
+def save_figure(fig, path: str, dpi: int = 110) -> str:
+    """Write a matplotlib figure to ``path`` atomically (its format from the extension, png by default) and
+    close it, so that a figure being redrawn over an old one never leaves half a file."""
+    import matplotlib.pyplot as plt
+
+    with atomic_open(path, "wb") as fh:
+        fig.savefig(fh, dpi=dpi, format=os.path.splitext(path)[1].lstrip(".") or "png")
+    plt.close(fig)
+    return path
+
+
 def write_json(path: str, obj, **kw) -> None:
     with atomic_open(path) as fh:
         json.dump(obj, fh, **{"indent": 1, **kw})

@@ -11,6 +11,8 @@ import os
 
 import numpy as np
 
+from tcmrl.files import save_figure
+
 
 def context_metrics(contexts: np.ndarray, labels: np.ndarray) -> dict[str, float]:
     """contexts (N, z), labels (N,) -> intra_/inter_ {cosine, euclidean, l1} (means over pairs i < j)."""
@@ -136,6 +138,5 @@ def plot_tsne(contexts: np.ndarray, task_ids: np.ndarray, is_test: np.ndarray, p
         fig.colorbar(sm, ax=ax, label=scalar_name)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
     return path

@@ -48,7 +48,7 @@ def plot_curves(paths: list[str], out: str, metric: str = "eval/return_ood") -> 
     from scipy.stats import t
 
     from tcmrl.config import load_config
-    from tcmrl.files import atomic_path
+    from tcmrl.files import save_figure
     from tcmrl.methods import get_method
 
     groups = defaultdict(list)
@@ -84,9 +84,7 @@ def plot_curves(paths: list[str], out: str, metric: str = "eval/return_ood") -> 
         ax.legend(fontsize=8)
     fig.suptitle(f"{metric}: mean over seeds, band = 95% t-interval where 2+ seeds")
     fig.tight_layout()
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
-        fig.savefig(fh, dpi=110, format=os.path.splitext(out)[1].lstrip(".") or "png")
-    plt.close(fig)
+    save_figure(fig, out)
     return summary
 
 
@@ -167,7 +165,7 @@ def plot_midrun(dirs: list[str], out: str) -> dict:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tcmrl.files import atomic_path
+    from tcmrl.files import save_figure
 
     read = {d: read_midrun(d) for d in dirs}
     fig, axes = plt.subplots(1, len(dirs), figsize=(6 * len(dirs), 4), squeeze=False)
@@ -196,7 +194,5 @@ def plot_midrun(dirs: list[str], out: str) -> dict:
         ax.legend(fontsize=7)
     fig.suptitle("meta-tests of checkpoints (scripts/midrun_eval.sh)")
     fig.tight_layout()
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
-        fig.savefig(fh, dpi=110, format=os.path.splitext(out)[1].lstrip(".") or "png")
-    plt.close(fig)
+    save_figure(fig, out)
     return read

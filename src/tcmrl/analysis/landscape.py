@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from tcmrl.device import make_generator, resolve_device
-from tcmrl.files import atomic_path, write_json
+from tcmrl.files import atomic_path, save_figure, write_json
 from tcmrl.nets import effective_matmul_precision, matmul_precision
 
 
@@ -151,5 +151,4 @@ def _plot(A, B, L, res, path):
     ax3.set_zlabel("encoder loss")
     ax3.set_title(f"sharpness({res['eps']}) {res['sharpness']:.3g}, cond {res['hessian_condition_number']:.3g}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

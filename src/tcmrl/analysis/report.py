@@ -27,7 +27,7 @@ from tcmrl.config import config_from_dict, make_train_config, read_json_object, 
 from tcmrl.envs import FAMILIES, paper_family
 from tcmrl.errors import ConfigError
 from tcmrl.evaluation import eval_dir_name
-from tcmrl.files import atomic_open, ensure_dir
+from tcmrl.files import atomic_open, ensure_dir, save_figure
 from tcmrl.methods import DEFAULT_METHOD, METHODS, get_method
 from tcmrl.paper import (
     TABLE1_FAMILY,
@@ -276,9 +276,7 @@ def _plot_curves(groups: dict, out_dir: str) -> list[str]:
         fig.suptitle(f"{family}: adaptation (mean; band: 95% t-interval over seeds where there are 2 or more)")
         fig.tight_layout()
         path = os.path.join(out_dir, f"adaptation-{family}.png")
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        paths.append(save_figure(fig, path))
     return paths
 
 
