@@ -14,6 +14,10 @@ _RAY_GROUP = "test_data.py"
 _RAY_TESTS = {"test_sweep_ray_backend", "test_ray_backend_on_a_local_instance_gives_the_same_dataset"}
 
 
+def pytest_configure(config):  # known with xdist disabled too (`-p no:xdist`), where xdist does not register it
+    config.addinivalue_line("markers", "xdist_group(name): tests of one group run on one xdist worker")
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("xdist_group") is None:

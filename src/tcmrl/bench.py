@@ -134,6 +134,12 @@ BENCH_CONFIGS = {
     "point-peer-equivalent-bf16": ("point-robot", _M, "peer-equivalent", {"matmul_precision": "bf16"}),
     "cheetah-paper-bf16": ("cheetah-vel", _M, "", {"matmul_precision": "bf16"}),
     "cheetah-paper-focal-bf16": ("cheetah-vel", _R, "", {"matmul_precision": "bf16"}),
+    # the other MuJoCo families at their defaults (issue 10's grids): a family's FLOPs per step are exact
+    # whatever else runs on the machine, so they time a family that has no run yet against one that has
+    **{f"{short}-paper{tag}": (family, method, "", {})
+       for short, family in (("hopper", "hopper-rand-params"), ("walker", "walker-rand-params"),
+                             ("ant", "ant-goal"), ("humanoid", "humanoid-dir"))
+       for tag, method in (("", _M), ("-focal", _R))},
 }
 
 
