@@ -1,10 +1,10 @@
 import os
 
+import pytest
+
 # One torch/BLAS thread per test process keeps CI timings stable on the 2-core machine.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
-
-import pytest  # noqa: E402
 
 # `pytest -n auto --dist loadgroup` (the README's test command) runs one group per worker. A group is a
 # test file, so each module-scoped fixture (a trained run, a collected dataset) is built once. The two
