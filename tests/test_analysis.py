@@ -416,8 +416,51 @@ def test_sweep_plan_times_an_untimed_trial_on_the_nearest_runs(tiny_sweep, tmp_p
     assert row["hours_left"] == pytest.approx(100 * 4.0 / 3600) and "focal-full" in row["note"]
     sib = next(r for r in plan([_grid(grid(roots / "v2", ["focal"], seeds=(2,)), tmp_path)]))
     assert sib["hours_left"] == pytest.approx(100 * 4.0 / 3600) and "estimate timed" not in sib["note"]
-    far = next(r for r in plan([_grid(grid(roots / "v3", ["focal"], families=("sparse-point-robot",)), tmp_path)]))
-    assert far["hours_left"] is None  # no timed run of the family anywhere
+    far_grid = _grid(grid(roots / "v3", ["focal"], families=("sparse-point-robot",)), tmp_path)
+    far = next(r for r in plan([far_grid]))
+    assert far["hours_left"] is None  # no timed run of the family anywhere, and no other family's has a config
+
+    # Then another family's run of the method, scaled by the FLOPs of the two steps: of the family nearest in
+    # observation + action size (Point-Robot's 2 + 2 before Half-Cheetah's 20 + 6, which is also timed here).
+    from tcmrl.bench import step_flops
+    from tcmrl.config import config_from_dict, load_config, make_train_config
+    from tcmrl.sweep import trials
+
+    tiny_focal = next(r for r in runs if "focal" in r)
+    point = roots / "v2" / "point-robot" / "focal-full" / "seed0"
+    shutil.copy(os.path.join(tiny_focal, "config.json"), point / "config.json")
+    cheetah = roots / "v2" / "cheetah-vel" / "focal-full" / "seed0"
+    summary(cheetah, 1.0, 10)
+    (cheetah / "config.json").write_text(make_train_config("cheetah-vel", "focal").to_json())
+    far = next(r for r in plan([far_grid]))
+    t = trials(far_grid)[0]
+    ratio = step_flops(make_train_config(t["family"], "focal", seed=1)) / step_flops(load_config(str(point / "config.json")))
+    assert ratio > 10  # a full-size Sparse-Point-Robot step against the tiny nets of the sweep above
+    assert far["hours_left"] == pytest.approx(100 * 3.0 * ratio / 3600)
+    assert f"estimate timed on {point} x {ratio:.2f} (FLOPs per step)" in far["note"]
+    assert config_from_dict(json.load(open(cheetah / "config.json")), "c").family == "cheetah-vel"
+
+
+def test_step_flops_counts_on_random_data_what_a_step_on_the_real_dataset_costs(tiny_sweep, tmp_path):
+    """``bench.step_flops`` (which times a family with no data yet) builds its trainer on random data of the
+    family's shapes; the FLOPs of a step there equal those of a step on the run's real dataset."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from tcmrl.bench import shape_dataset, step_flops
+    from tcmrl.config import load_config
+    from tcmrl.data import load
+    from tcmrl.train import Trainer
+
+    _, runs = tiny_sweep
+    for method in ("tcmrl", "focal"):
+        cfg = load_config(os.path.join(next(r for r in runs if f"{method}-full" in r), "config.json"))
+        tr = Trainer(cfg, str(tmp_path / method))
+        with FlopCounterMode(display=False) as fc:
+            tr.train_step()
+        assert step_flops(cfg) == fc.get_total_flops() > 0
+    real, shapes = load(cfg.data), shape_dataset(cfg.family)
+    assert (shapes.obs_dim, shapes.act_dim, shapes.horizon, shapes.split) == \
+        (real.obs_dim, real.act_dim, real.horizon, real.split)
 
 
 def _grid(spec: dict, tmp_path) -> dict:

@@ -119,6 +119,52 @@ def _worker(spec: dict) -> dict:
     return out
 
 
+def shape_dataset(family: str, trajectories_per_task: int = 2, seed: int = 0):
+    """A dataset of ``family``'s shapes (tasks, split, horizon, observation and action sizes) holding random
+    numbers: ``trajectories_per_task`` full-horizon trajectories per task. A training step's FLOPs depend on
+    the shapes alone, so ``step_flops`` counts them on this for a family whose data is not made yet."""
+    import numpy as np
+
+    from tcmrl.data import storage
+    from tcmrl.envs import get_family
+
+    fam = get_family(family)
+    rng = np.random.default_rng(seed)
+    n, h = fam.n_tasks * trajectories_per_task, fam.horizon
+    tr = {"observations": rng.standard_normal((n, h, fam.obs_dim), np.float32),
+          "next_observations": rng.standard_normal((n, h, fam.obs_dim), np.float32),
+          "actions": rng.uniform(-1, 1, (n, h, fam.act_dim)).astype(np.float32),
+          "rewards": rng.standard_normal((n, h), np.float32), "terminated": np.zeros((n, h), bool),
+          "truncated": np.zeros((n, h), bool), "lengths": np.full(n, h, np.int64),
+          "task_id": np.repeat(np.arange(fam.n_tasks, dtype=np.int64), trajectories_per_task),
+          "checkpoint_id": np.zeros(n, np.int64)}
+    if fam.has_dense_reward:
+        tr["dense_rewards"] = rng.standard_normal((n, h), np.float32)
+    return storage.Dataset(family, "shapes", fam.obs_dim, fam.act_dim, h, fam.all_task_params(),
+                           np.isin(np.arange(fam.n_tasks), fam.test_tasks), tr, split=fam.split_dict())
+
+
+def step_flops(cfg) -> int:
+    """The FLOPs of one training step at ``cfg`` (forward and backward, ``torch.utils.flop_counter``),
+    counted on ``shape_dataset`` (no data file is read; the config's data selection is dropped, as it
+    changes which rows are drawn, not how many), on the CPU in float32 (a bf16 run's matmuls are the same
+    FLOPs), with no evaluation."""
+    import dataclasses
+    import tempfile
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from tcmrl.train import Trainer
+
+    cfg = dataclasses.replace(cfg, data="", eval_every=0, device="cpu", matmul_precision="ieee",
+                              data_first_checkpoint=0, data_last_checkpoint=0, data_traj_per_checkpoint=0)
+    with tempfile.TemporaryDirectory() as d:
+        tr = Trainer(cfg, d, dataset=shape_dataset(cfg.family))
+        with FlopCounterMode(display=False) as fc:
+            tr.train_step()
+    return int(fc.get_total_flops())
+
+
 _M, _R = FLAGSHIP, REFERENCE  # the paper's method and the baseline it is compared against (tcmrl.methods)
 BENCH_CONFIGS = {
     # name: (family, method, preset, overrides); "-focal": the reference baseline

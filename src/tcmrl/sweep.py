@@ -170,13 +170,17 @@ def _timed_rate(d: str) -> float | None:
     return ck["train_time"] / ck["step"] if ck and "error" not in ck and ck["step"] and ck["train_time"] else None
 
 
-def _seconds_per_step(run: str) -> tuple[float, str] | None:
+def _seconds_per_step(run: str, cfg=None) -> tuple[float, str] | None:
     """Mean training seconds per step for a run without a checkpoint of its own, and what it was timed on
     (``"seeds"`` or one run's path), from the nearest runs that have one: (1) its sibling seeds (same root,
     family, method and variant), else (2) the same family, method and variant under another root beside it
     (``runs/v2-40k/...`` is timed on ``runs/v2/...``), else (3) the same family with another method or
-    variant under any of those roots. Tiers 2-3 are a planning figure only: another budget, another machine
-    or method (FOCAL steps cost less than TCMRL's) may run at another rate, so the plan names the run used."""
+    variant under any of those roots, else (4) with ``cfg`` (the trial's config), a run of the same method
+    and variant on another family, its rate scaled by the FLOPs of a step at ``cfg`` over those of a step at
+    its saved config (``bench.step_flops``: seconds each, counted on random data of the family's shapes; on
+    this CPU steps/s followed the FLOP ratio within 4%, docs/results.md session 25). Tiers 2-4 are a planning
+    figure only: another budget, another machine or method (FOCAL steps cost less than TCMRL's) may run at
+    another rate, so the plan names the run used."""
     import glob
 
     mv_dir = os.path.dirname(run)
@@ -200,7 +204,56 @@ def _seconds_per_step(run: str) -> tuple[float, str] | None:
         if timed:
             basis = "seeds" if k == 0 else ", ".join(d for d, _ in timed[:2]) + (" ..." if len(timed) > 2 else "")
             return sum(r for _, r in timed) / len(timed), basis
+    return _flop_scaled_rate(glob.glob(os.path.join(glob.escape(roots), "*", "*", mv, "*")), family,
+                             os.path.dirname(fam_dir), cfg)
+
+
+def _flop_scaled_rate(dirs: list[str], family: str, root: str, cfg) -> tuple[float, str] | None:
+    """Tier 4 of ``_seconds_per_step``: a timed run in ``dirs`` of another family with a readable config, its
+    seconds per step times the FLOP ratio of the two configs' steps. The run taken is of the family nearest
+    in observation + action size (tiny nets run far below the CPU's FLOP rate: a Point-Robot step says
+    little about a Humanoid one), under the trial's own ``root`` first (most likely this machine's)."""
+    from tcmrl.config import load_config
+    from tcmrl.envs import FAMILIES, get_family
+
+    if cfg is None:
+        return None
+
+    def size(f: str) -> int:
+        fam = get_family(f)
+        return fam.obs_dim + fam.act_dim
+
+    fam_of = {d: os.path.basename(os.path.dirname(os.path.dirname(d))) for d in dirs}
+    sizes = {f: size(f) for f in set(fam_of.values()) | {family} if f in FAMILIES}
+    order = sorted((d for d in dirs if fam_of[d] != family and fam_of[d] in sizes),
+                   key=lambda d: (abs(sizes[fam_of[d]] - sizes[family]), not d.startswith(root + os.sep), d))
+    for d in order:
+        rate = _timed_rate(d)
+        if not rate:
+            continue
+        try:
+            other = load_config(os.path.join(d, "config.json"))
+        except ConfigError:
+            continue
+        ratio = _cached_flops(cfg) / _cached_flops(other)
+        return rate * ratio, f"{d} x {ratio:.2f} (FLOPs per step)"
     return None
+
+
+_FLOPS: dict[str, int] = {}
+
+
+def _cached_flops(cfg) -> int:
+    """``bench.step_flops`` once per config in a process: the seeds of a trial, its budget and its data file
+    share one count."""
+    import dataclasses
+
+    from tcmrl.bench import step_flops
+
+    key = dataclasses.replace(cfg, seed=0, steps=0, data="").to_json()
+    if key not in _FLOPS:
+        _FLOPS[key] = step_flops(cfg)
+    return _FLOPS[key]
 
 
 def trial_state(t: dict) -> dict:
@@ -210,8 +263,9 @@ def trial_state(t: dict) -> dict:
     (``error.log`` newer than the checkpoint; ``other data`` if it says the resume was refused on a remade
     dataset), ``not started``. ``hours_left``: the remaining RL steps at this run's own mean rate (its
     checkpoint's training time), else at the rate of the nearest timed runs (``_seconds_per_step``: sibling
-    seeds, then the same trial under another root, then the family's other methods; the note names the run
-    for the last two); pretraining time left is not estimated."""
+    seeds, then the same trial under another root, then the family's other methods, then another family's
+    run of the method scaled by FLOPs per step; the note names the run for the last three); pretraining
+    time left is not estimated."""
     from tcmrl.files import RunLock
     from tcmrl.train import evaluated_at
 
@@ -223,7 +277,7 @@ def trial_state(t: dict) -> dict:
     if ck and "error" in ck:
         return {**out, "state": "failed", "note": f"checkpoint unreadable: {ck['error']}"}
     own = (ck["train_time"] / ck["step"], "own") if ck and ck["step"] else None
-    rate, basis = own or _seconds_per_step(run) or (None, "")
+    rate, basis = own or _seconds_per_step(run, _trial_config(t)) or (None, "")
     if ck:
         out["step"] = ck["step"]
         if ck["step"] >= steps:
@@ -269,10 +323,14 @@ def _failure(err: str) -> dict:
     return {"state": "failed", "note": f"{last[:120]} (see {err})" if last else f"see {err}"}
 
 
-def _default_steps(t: dict) -> int:
+def _trial_config(t: dict):
     from tcmrl.config import make_train_config
 
-    return make_train_config(t["family"], t["method"], variant=t["variant"], **t["overrides"]).steps
+    return make_train_config(t["family"], t["method"], variant=t["variant"], seed=t["seed"], **t["overrides"])
+
+
+def _default_steps(t: dict) -> int:
+    return _trial_config(t).steps
 
 
 def plan(grids: list[dict]) -> list[dict]:
