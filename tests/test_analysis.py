@@ -434,7 +434,8 @@ def test_sweep_plan_times_an_untimed_trial_on_the_nearest_runs(tiny_sweep, tmp_p
     (cheetah / "config.json").write_text(make_train_config("cheetah-vel", "focal").to_json())
     far = next(r for r in plan([far_grid]))
     t = trials(far_grid)[0]
-    ratio = step_flops(make_train_config(t["family"], "focal", seed=1)) / step_flops(load_config(str(point / "config.json")))
+    ratio = step_flops(make_train_config(t["family"], "focal", seed=1)) / step_flops(load_config(str(point /
+                                                                                                   "config.json")))
     assert ratio > 10  # a full-size Sparse-Point-Robot step against the tiny nets of the sweep above
     assert far["hours_left"] == pytest.approx(100 * 3.0 * ratio / 3600)
     assert f"estimate timed on {point} x {ratio:.2f} (FLOPs per step)" in far["note"]

@@ -375,6 +375,33 @@ def _tb_scalars(tb_dir: str) -> dict[str, list]:
     return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
 
 
+def test_context_spread_and_saturated_units_match_a_loop_over_pairs_and_units():
+    """The logged watch on the contexts: mean same-task / different-task distances against a loop over the
+    pairs, and the tanh units stuck beyond ±0.99 with one sign in every context (a unit at +1 in some
+    contexts and -1 in others still tells tasks apart: not counted)."""
+    from tcmrl.train import _context_spread
+
+    B, J, z = 4, 3, 6
+    c = torch.rand(B, J, z, generator=torch.Generator().manual_seed(0)) * 1.8 - 0.9
+    c[..., 1] = 0.995
+    c[..., 3] = -0.999
+    c[:2, :, 4], c[2:, :, 4] = 0.999, -0.999
+    c[0, 0, 5] = 0.98  # one context below the bound: that unit is not stuck
+    c[1:, :, 5] = 0.999
+    out = _context_spread(c, bounded=True)
+    intra, inter = [], []
+    for a in range(B * J):
+        for b in range(B * J):
+            if a != b:
+                (intra if a // J == b // J else inter).append(float((c.reshape(-1, z)[a] - c.reshape(-1, z)[b]).norm()))
+    assert float(out["ctx_dist_intra"]) == pytest.approx(np.mean(intra), rel=1e-5)
+    assert float(out["ctx_dist_inter"]) == pytest.approx(np.mean(inter), rel=1e-5)
+    stuck = sum(all(float(x) > 0.99 for x in c[..., u].flatten()) or all(float(x) < -0.99 for x in c[..., u].flatten())
+                for u in range(z))
+    assert float(out["ctx_saturated_dims"]) == stuck == 2
+    assert "ctx_saturated_dims" not in _context_spread(c)  # a linear or sphere encoder: not logged
+
+
 def test_tensorboard_holds_grouped_curves_and_the_final_meta_test(data_file, tmp_path):
     from tcmrl.evaluation import evaluate_run
 
@@ -382,7 +409,8 @@ def test_tensorboard_holds_grouped_curves_and_the_final_meta_test(data_file, tmp
     Trainer(_cfg(data_file, steps=20, log_every=10, checkpoint_every=10), run).fit(progress=False)
     res = evaluate_run(run, splits=("test", "train"))
     tags = _tb_scalars(os.path.join(run, "tb"))
-    assert {"losses/loss_q", "losses/L_Cm", "charts/ctx_dist_inter", "charts/steps_per_s"} <= set(tags)
+    assert {"losses/loss_q", "losses/L_Cm", "charts/ctx_dist_inter", "charts/ctx_saturated_dims",
+            "charts/steps_per_s"} <= set(tags)
     assert [s for s, _ in tags["losses/loss_q"]] == [10, 20]
     (step, value), = tags["eval/final_return_ood"]
     assert step == 20 and value == pytest.approx(res["ood"]["return"], rel=1e-6)

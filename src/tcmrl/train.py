@@ -106,9 +106,12 @@ def _check_batch_fits(cfg: TrainConfig, T: int, obs_dim: int, act_dim: int, devi
                           f"machine's {avail / 2**30:.1f} GiB (lower 'K', 'ctx_concat', 'meta_batch' or 'n_ctx_traj')")
 
 
-def _context_spread(c_seq: torch.Tensor) -> dict[str, torch.Tensor]:
+def _context_spread(c_seq: torch.Tensor, bounded: bool = False) -> dict[str, torch.Tensor]:
     """Mean Euclidean distance of same-task and of different-task sequence contexts in the batch (B, J, z):
-    a cheap watch on collapse (both near 0) or on contexts that ignore the task (equal)."""
+    a cheap watch on collapse (both near 0) or on contexts that ignore the task (equal). ``bounded`` (a tanh
+    encoder): also ``ctx_saturated_dims``, the latent units beyond ±0.99 with one sign in every context of the
+    batch: a unit there carries no task information and its gradient through tanh is ~0, so it seldom comes
+    back (Ant-Goal TCMRL: all 20 for 2,100 steps, then 17 for good; docs/results.md session 26)."""
     B, J, z = c_seq.shape
     d = torch.cdist(c_seq.reshape(B * J, z), c_seq.reshape(B * J, z))
     same = torch.arange(B, device=c_seq.device).repeat_interleave(J)
@@ -120,6 +123,9 @@ def _context_spread(c_seq: torch.Tensor) -> dict[str, torch.Tensor]:
         out["ctx_dist_intra"] = (d * (same & off)).sum() / (B * J * (J - 1))
     if B > 1:
         out["ctx_dist_inter"] = (d * ~same).sum() / (B * J * (B - 1) * J)
+    if bounded:
+        flat = c_seq.reshape(B * J, z)
+        out["ctx_saturated_dims"] = ((flat > 0.99).all(0) | (flat < -0.99).all(0)).sum().float()
     return out
 
 
@@ -272,7 +278,7 @@ class Trainer:
         self.method.before_step(self.step, self._step_view)  # (E5) periodic work (GENTLE's relabelling)
         batch = self.context_batch(*self.sample())
         method_loss, logs = self.method.loss(batch)
-        logs.update(_context_spread(batch.c_seq.detach()))
+        logs.update(_context_spread(batch.c_seq.detach(), bounded=getattr(self.encoder, "out", "") == "tanh"))
         # The method's losses and the RL losses train disjoint parameters, so backpropagating the method's
         # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
         # before the RL graph is built (lower peak memory).
