@@ -277,7 +277,7 @@ def trial_state(t: dict) -> dict:
     if ck and "error" in ck:
         return {**out, "state": "failed", "note": f"checkpoint unreadable: {ck['error']}"}
     own = (ck["train_time"] / ck["step"], "own") if ck and ck["step"] else None
-    rate, basis = own or _seconds_per_step(run, _trial_config(t)) or (None, "")
+    rate, basis = own or _seconds_per_step(run, _trial_config(t, strict=False)) or (None, "")
     if ck:
         out["step"] = ck["step"]
         if ck["step"] >= steps:
@@ -323,10 +323,17 @@ def _failure(err: str) -> dict:
     return {"state": "failed", "note": f"{last[:120]} (see {err})" if last else f"see {err}"}
 
 
-def _trial_config(t: dict):
+def _trial_config(t: dict, strict: bool = True):
+    """The trial's TrainConfig as ``run_trial`` makes it (without its dataset); ``strict=False``: None where the
+    grid's overrides do not make one (the plan still lists the trial; running it reports the error)."""
     from tcmrl.config import make_train_config
 
-    return make_train_config(t["family"], t["method"], variant=t["variant"], seed=t["seed"], **t["overrides"])
+    try:
+        return make_train_config(t["family"], t["method"], variant=t["variant"], seed=t["seed"], **t["overrides"])
+    except ConfigError:
+        if strict:
+            raise
+        return None
 
 
 def _default_steps(t: dict) -> int:
