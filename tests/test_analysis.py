@@ -440,6 +440,9 @@ def test_sweep_plan_times_an_untimed_trial_on_the_nearest_runs(tiny_sweep, tmp_p
     assert far["hours_left"] == pytest.approx(100 * 3.0 * ratio / 3600)
     assert f"estimate timed on {point} x {ratio:.2f} (FLOPs per step)" in far["note"]
     assert config_from_dict(json.load(open(cheetah / "config.json")), "c").family == "cheetah-vel"
+    bad = _grid({**grid(roots / "v4", ["focal"], families=("sparse-point-robot",)), "overrides": {"w_cm": 0.5}},
+                tmp_path)  # a field FOCAL does not have: listed, not estimated (running it reports the error)
+    assert [r["hours_left"] for r in plan([bad])] == [None]
 
 
 def test_step_flops_counts_on_random_data_what_a_step_on_the_real_dataset_costs(tiny_sweep, tmp_path):
