@@ -6,6 +6,8 @@
 # metrics.csv, eval/ and report/report.md under evidence/midrun/<run without its runs/ prefix>/step-N/
 # (MIDRUN_DIR overrides evidence/midrun).
 # ~5 min for Half-Cheetah-Vel on one busy core; the lanes keep training beside it.
+# CHECKPOINT=FILE meta-tests that checkpoint instead of the run's current one: a kept one, RUN/checkpoints/step-N.pt
+# (`keep_every`), so that a finished run's course can be read after it.
 # Usage: bash scripts/midrun_eval.sh RUN [EVAL_SEEDS=5]     e.g. bash scripts/midrun_eval.sh runs/v2/cheetah-vel/tcmrl-full/seed0
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -22,6 +24,10 @@ mkdir "$copy"
 for f in checkpoint.pt config.json split.json run.json metrics.jsonl metrics.csv; do
   [ -f "$run/$f" ] && cp -p "$run/$f" "$copy/$f"
 done
+if [ -n "${CHECKPOINT:-}" ]; then
+  [ -f "$CHECKPOINT" ] || { echo "midrun_eval: CHECKPOINT=$CHECKPOINT: no such file" >&2; exit 2; }
+  cp -p "$CHECKPOINT" "$copy/checkpoint.pt"
+fi
 step=$("$py" -c 'import sys, torch; print(torch.load(sys.argv[1], weights_only=True, map_location="cpu")["step"])' "$copy/checkpoint.pt")
 data=$("$py" -c 'import json, sys; print(json.load(open(sys.argv[1]))["data"])' "$copy/config.json")
 case "$run" in  # the run's path below runs/ (runs/v2/F/M-V/seedS -> v2/F/M-V/seedS), else its last three parts

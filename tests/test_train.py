@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 
 import numpy as np
@@ -167,6 +168,37 @@ def test_resume_may_change_the_runtime_fields(data_file, tmp_path):
         train_and_evaluate(cfg(40, 3, log=1), run, offline=False)
     with pytest.raises(ConfigError, match=r"different config \(fields \['lr'\]\)"):
         Trainer(_cfg(data_file, steps=30, checkpoint_every=5, log_every=5, eval_every=0, lr=1e-3), run, resume=True)
+
+
+def test_kept_checkpoints_hold_their_step_and_resume_as_the_run_did(data_file, tmp_path):
+    """``keep_every`` keeps checkpoints/step-N.pt at those steps, through a resume that turns it on (a runtime
+    field); a kept file is the run's state at N (a copy of the run resumed from it ends bit-identical to the
+    run), later checkpoints do not change it; a value that is no multiple of checkpoint_every is refused."""
+    from tcmrl.agent import read_checkpoint
+    from tcmrl.train import train_and_evaluate
+
+    cfg = lambda keep: _cfg(data_file, steps=30, checkpoint_every=5, log_every=5, eval_every=0,  # noqa: E731
+                            keep_every=keep)
+    run = str(tmp_path / "run")
+    Trainer(cfg(0), run).fit(stop_at=10, progress=False)
+    assert not os.path.exists(os.path.join(run, "checkpoints"))
+    train_and_evaluate(cfg(10), run, offline=False)  # turned on at the resume
+    kept = sorted(os.listdir(os.path.join(run, "checkpoints")))
+    assert kept == ["step-0000020.pt", "step-0000030.pt"]
+    at20 = torch.load(os.path.join(run, "checkpoints", kept[0]), weights_only=True)
+    assert at20["step"] == 20 and read_checkpoint(run)["step"] == 30
+    copy = str(tmp_path / "copy")
+    os.makedirs(copy)
+    for f in ("config.json", "split.json", "run.json"):
+        shutil.copy(os.path.join(run, f), os.path.join(copy, f))
+    shutil.copy(os.path.join(run, "checkpoints", kept[0]), os.path.join(copy, "checkpoint.pt"))
+    again = Trainer(cfg(10), copy, resume=True)
+    again.fit(progress=False)
+    final = Trainer(cfg(10), run, resume=True, read_only=True)
+    for (k, v), (_, w) in zip(final.ac.state_dict().items(), again.ac.state_dict().items()):
+        assert torch.equal(v, w), k
+    with pytest.raises(ConfigError, match="'keep_every' = 12 must be 0 or a multiple of 'checkpoint_every' = 5"):
+        _cfg(data_file, checkpoint_every=5, log_every=5, keep_every=12)
 
 
 def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tmp_path, monkeypatch):
@@ -585,10 +617,12 @@ def test_bf16_on_a_cpu_without_bf16_units_runs_exact_float32_and_says_so(data_fi
 
 def test_midrun_eval_meta_tests_a_copy_and_archives_its_results(data_file, tmp_path):
     """scripts/midrun_eval.sh: the run is left as it was, the copy's meta-test and report land in
-    MIDRUN_DIR/<family>/<method-variant>/<seed>/step-N/, and a second read of the same step is refused (exit 2)."""
+    MIDRUN_DIR/<family>/<method-variant>/<seed>/step-N/, and a second read of the same step is refused (exit 2);
+    CHECKPOINT=FILE meta-tests a kept checkpoint (``keep_every``) as its own step."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     run = tmp_path / "runs" / "point-robot" / "tcmrl-full" / "seed0"
-    Trainer(_cfg(data_file, steps=4, eval_every=0), str(run)).fit(progress=False)
+    Trainer(_cfg(data_file, steps=4, eval_every=0, checkpoint_every=2, log_every=1, keep_every=2),
+            str(run)).fit(progress=False)
     before = sorted(os.listdir(run))
     env = {**os.environ, "MIDRUN_DIR": str(tmp_path / "midrun")}
     cmd = ["bash", os.path.join(root, "scripts", "midrun_eval.sh"), str(run), "1"]
@@ -602,6 +636,13 @@ def test_midrun_eval_meta_tests_a_copy_and_archives_its_results(data_file, tmp_p
     assert sorted(os.listdir(run)) == before and not (run / "eval").exists()  # the run itself is untouched
     again = subprocess.run(cmd, capture_output=True, text=True, env=env)
     assert again.returncode == 2 and "exists already" in again.stderr
+    kept = subprocess.run(cmd, capture_output=True, text=True,
+                          env={**env, "CHECKPOINT": str(run / "checkpoints" / "step-0000002.pt")})
+    assert kept.returncode == 0, kept.stderr
+    res2 = json.load(open(step_dir.parent / "step-2" / "eval" / "results.json"))
+    assert res2["step"] == 2 and res2["ood"]["return"] != res["ood"]["return"]
+    bad = subprocess.run(cmd, capture_output=True, text=True, env={**env, "CHECKPOINT": str(tmp_path / "no.pt")})
+    assert bad.returncode == 2 and "no such file" in bad.stderr
 
 
 def test_plot_midrun_tabulates_and_draws_each_checkpoint_meta_test(data_file, tmp_path, capsys):

@@ -107,6 +107,10 @@ class TrainConfig:
     # -- bookkeeping -------------------------------------------------------------------------
     log_every: int = 100
     checkpoint_every: int = 2_000
+    # also keep the checkpoint of every keep_every-th step as checkpoints/step-N.pt (0: only the latest): a
+    # run's course can then be meta-tested or diagnosed after it (a multiple of checkpoint_every; a hard link
+    # where the file system allows, so each costs one checkpoint's size on disk, ~11-17 MB on MuJoCo)
+    keep_every: int = 0
     torch_threads: int = 0  # 0 = torch default
     # where the tensors live (tcmrl.device): auto = the GPU when torch sees one. A run may resume on another
     # device (not bit-identically then: CPU and CUDA kernels and random streams differ)
@@ -151,7 +155,7 @@ FAMILY_DEFAULTS: dict[str, dict] = {
 # change them (``steps``: to train on; ``checkpoint_every``: a slow run resumed near a deadline may save
 # more often, since a checkpoint never changes what is computed).
 META_TEST_FIELDS = ("adapt_episodes", "explore_steps", "eval_seeds")  # read by meta-testing only
-RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every", "eval_seeds")
+RUNTIME_FIELDS = ("steps", "device", "wandb_project", "checkpoint_every", "keep_every", "eval_seeds")
 
 # Values that reproduce the behaviour of runs saved before a field existed: a saved config.json lacking
 # the field is read with this value, not today's default (SPEC §7: old runs keep their saved config).
@@ -332,6 +336,9 @@ def check_new(cfg: TrainConfig) -> None:
     """Rules for configs made now (saved configs of older runs are read even where they break them)."""
     if cfg.log_every < 1 or cfg.checkpoint_every < 1:
         raise ConfigError("config fields 'log_every' and 'checkpoint_every' must be >= 1")
+    if cfg.keep_every < 0 or cfg.keep_every % cfg.checkpoint_every:
+        raise ConfigError(f"config field 'keep_every' = {cfg.keep_every} must be 0 or a multiple of "
+                          f"'checkpoint_every' = {cfg.checkpoint_every} (only checkpointed steps can be kept)")
     if cfg.checkpoint_every % cfg.log_every:
         raise ConfigError(f"config field 'checkpoint_every' = {cfg.checkpoint_every} must be a multiple of "
                           f"'log_every' = {cfg.log_every} (a resumed run then logs exactly what an uninterrupted "

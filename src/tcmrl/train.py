@@ -418,6 +418,8 @@ class Trainer:
                     log.log(self.step, {"eval/return_ood": float(res["final_return"].mean())})
                 if self.step % cfg.checkpoint_every == 0 or self.step == end:
                     self.save_checkpoint()
+                    if cfg.keep_every and self.step % cfg.keep_every == 0:
+                        keep_checkpoint(self.run_dir, self.step)
         finally:
             if bar is not None:
                 bar.close()
@@ -434,6 +436,25 @@ class Trainer:
             summary["peak_gpu_memory_gib"] = torch.cuda.max_memory_allocated(self.device) / 2 ** 30
         write_json(os.path.join(self.run_dir, "train_summary.json"), summary, sort_keys=True)
         return summary
+
+
+KEPT = "checkpoints"  # a run's kept checkpoints (``TrainConfig.keep_every``): KEPT/step-N.pt
+
+
+def keep_checkpoint(run_dir: str, step: int) -> str:
+    """Keep the checkpoint just written as ``checkpoints/step-N.pt``: a hard link where the file system
+    allows (``checkpoint.pt`` is later replaced by a rename, so the link goes on holding this step's file),
+    else a copy; atomic either way. Returns its path."""
+    import shutil
+
+    os.makedirs(os.path.join(run_dir, KEPT), exist_ok=True)
+    dst = os.path.join(run_dir, KEPT, f"step-{step:07d}.pt")
+    with atomic_path(dst) as tmp:
+        try:
+            os.link(os.path.join(run_dir, CHECKPOINT), tmp)
+        except OSError:
+            shutil.copyfile(os.path.join(run_dir, CHECKPOINT), tmp)
+    return dst
 
 
 def train(cfg: TrainConfig, run_dir: str, resume: bool = False, progress: bool = True) -> dict:
