@@ -33,6 +33,10 @@ def _cfg(data, method, **kw):
 # -- the seam ------------------------------------------------------------------------------------
 
 
+# diagnostics logged since the golden files were made (they read the contexts, change no loss)
+LOGGED_SINCE_GOLDEN = {"ctx_saturated_dims"}
+
+
 def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     """TCMRL's and FOCAL's logs of three steps equal, bit for bit, those of the code before the refactor
     (tests/golden/make_method_losses.py, run at the commit before it on the same kind of CPU); the
@@ -47,7 +51,7 @@ def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     for method, brac in CASES:
         got = logs_of(data_file, method, brac, str(tmp_path / f"{method}{brac}"))
         for step, (g, w) in enumerate(zip(got, want[f"{method}-brac{int(brac)}"])):
-            assert set(g) == set(w), (method, brac)
+            assert set(g) - LOGGED_SINCE_GOLDEN == set(w), (method, brac)
             for k, v in w.items():
                 if k.startswith("ctx_dist_") or not exact:  # diagnostics: now a masked sum (no device sync)
                     rel = 1e-5 if exact else 1e-2
