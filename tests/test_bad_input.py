@@ -94,6 +94,7 @@ CASES = [  # (argv, a piece of the one-line message)
     (TRAIN + ["--set", "meta_batch=0"], "'meta_batch' must be >= 1"),
     (TRAIN + ["--set", "meta_batch=500"], "'meta_batch' = 500 exceeds"),
     (TRAIN + ["--set", "checkpoint_every=15"], "multiple of 'log_every'"),
+    (TRAIN + ["--set", "keep_every=7"], "'keep_every' = 7 must be 0 or a multiple of 'checkpoint_every'"),
     (TRAIN + ["--set", "hidden=1000000"], "networks of width 1000000"),
     (TRAIN + ["--set", "K=100000000", "--set", "hidden=256"], "for the encoder alone"),
     (TRAIN + ["--set", "matmul_precision=fp8"], "'matmul_precision' must be one of"),
