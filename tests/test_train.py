@@ -769,12 +769,14 @@ def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path
 @pytest.mark.parametrize("grid", ["hopper-v2", "walker-v2", "ant-v2", "humanoid-v2"])
 def test_mujoco_bench_configs_train_what_the_issue_10_grids_train(grid):
     """A family's bench config times the step its grid runs: every field that changes a gradient step is the
-    same; only the run's length, logging, data path and the matmul precision the grid asks for may differ."""
+    same; only the run's length, logging, checkpoints kept, data path and the matmul precision the grid asks
+    for may differ."""
     from tcmrl import bench
     from tcmrl.sweep import load_grid, trials
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    outside_the_step = {"steps", "eval_every", "checkpoint_every", "data", "matmul_precision", "log_every"}
+    outside_the_step = {"steps", "eval_every", "checkpoint_every", "keep_every", "data", "matmul_precision",
+                        "log_every"}
     for t in trials(load_grid(os.path.join(root, "grids", f"{grid}.json"))):
         name = next(n for n, (f, m, preset, over) in bench.BENCH_CONFIGS.items()
                     if (f, m) == (t["family"], t["method"]) and not preset and not over)
