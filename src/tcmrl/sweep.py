@@ -120,15 +120,11 @@ def run_trial(t: dict, threads: int = 1) -> str:
     import torch
 
     torch.set_num_threads(threads)
-    from tcmrl.config import make_train_config
     from tcmrl.data import collect
     from tcmrl.train import train_and_evaluate
 
     data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
-    over = dict(t["overrides"])
-    if t["steps"]:
-        over["steps"] = t["steps"]
-    cfg = make_train_config(t["family"], t["method"], variant=t["variant"], data=data, seed=t["seed"], **over)
+    cfg = _trial_config(t, data=data, **({"steps": t["steps"]} if t["steps"] else {}))
     _check_saved_config(t["run"], cfg, t["overrides"])
     train_and_evaluate(cfg, t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
@@ -323,13 +319,14 @@ def _failure(err: str) -> dict:
     return {"state": "failed", "note": f"{last[:120]} (see {err})" if last else f"see {err}"}
 
 
-def _trial_config(t: dict, strict: bool = True):
-    """The trial's TrainConfig as ``run_trial`` makes it (without its dataset); ``strict=False``: None where the
-    grid's overrides do not make one (the plan still lists the trial; running it reports the error)."""
+def _trial_config(t: dict, strict: bool = True, **extra):
+    """The trial's TrainConfig (``run_trial`` adds its dataset and steps in ``extra``); ``strict=False``: None
+    where the grid's overrides do not make one (the plan still lists the trial; running it reports the error)."""
     from tcmrl.config import make_train_config
 
     try:
-        return make_train_config(t["family"], t["method"], variant=t["variant"], seed=t["seed"], **t["overrides"])
+        return make_train_config(t["family"], t["method"], variant=t["variant"], seed=t["seed"],
+                                 **{**t["overrides"], **extra})
     except ConfigError:
         if strict:
             raise
