@@ -201,6 +201,63 @@ def test_kept_checkpoints_hold_their_step_and_resume_as_the_run_did(data_file, t
         _cfg(data_file, checkpoint_every=5, log_every=5, keep_every=12)
 
 
+@pytest.mark.parametrize("method", ["tcmrl", "focal"])
+def test_context_only_trains_the_contexts_of_the_full_run_bit_for_bit(method, data_file, tmp_path):
+    """Backbone "context_only": no actor-critic step, yet (the encoder learning from the method's losses alone,
+    and those drawing from the numpy generator only) the encoder and the method's modules end bit-identical to
+    the full BRAC run's, whose evaluations and fresh dual batches leave them alone; its logged context terms are
+    the full run's; it cannot be meta-tested; methods whose contexts the actor-critic trains are refused."""
+    from tcmrl.evaluation import evaluate_run
+
+    cfg = lambda backbone: _cfg(data_file, method, steps=30, brac=True, eval_every=10,  # noqa: E731
+                                dual_batches="fresh", backbone=backbone)
+    full = Trainer(cfg("brac_sac"), str(tmp_path / "full"))
+    full.fit(progress=False)
+    probe = Trainer(cfg("context_only"), str(tmp_path / "ctx"))
+    ac_before = {k: v.clone() for k, v in probe.ac.state_dict().items()}
+    probe.fit(progress=False)
+    for a, b in [(full.encoder, probe.encoder), (full.method, probe.method)]:
+        for (k, v), (_, w) in zip(a.state_dict().items(), b.state_dict().items()):
+            assert torch.equal(v, w), k
+    assert all(torch.equal(v, probe.ac.state_dict()[k]) for k, v in ac_before.items())  # no RL update at all
+    assert any(not torch.equal(v, full.ac.state_dict()[k]) for k, v in ac_before.items())
+    lines = lambda p: [json.loads(x) for x in open(p / "metrics.jsonl")]  # noqa: E731
+    fa, fb = lines(tmp_path / "full"), lines(tmp_path / "ctx")
+    assert [r["step"] for r in fb] == [r["step"] for r in fa if "loss_context" in r]
+    ctx_keys = {k for r in fb for k in r} - {"step", "steps_per_s", "time"}
+    assert {"loss_context", "ctx_dist_inter"} <= ctx_keys and not ctx_keys & {"loss_q", "alpha", "divergence"}
+    rows_a = [r for r in fa if "loss_context" in r]
+    for ra, rb in zip(rows_a, fb):
+        assert {k: rb[k] for k in ctx_keys if k in rb} == {k: ra[k] for k in ctx_keys if k in rb}
+    assert not any("eval/return_ood" in r for r in fb)
+    with pytest.raises(ConfigError, match="trained its contexts only"):
+        evaluate_run(str(tmp_path / "ctx"))
+    for other in ("corro", "anole", "gentle"):
+        with pytest.raises(ConfigError, match=f"'context_only': method '{other}' trains its contexts"):
+            _cfg(data_file, other, backbone="context_only")
+
+
+def test_layernorm_encoder_normalises_each_hidden_layer_before_its_relu(data_file, tmp_path):
+    """``enc_norm="layernorm"``: every hidden pre-activation of the encoder has mean 0 and variance 1 over its
+    units (at the LayerNorm's initial gain 1, bias 0), whatever the input's scale; the run trains and the default
+    encoder has no LayerNorm."""
+    tr = Trainer(_cfg(data_file, enc_norm="layernorm", enc_hidden=48), str(tmp_path / "ln"))
+    norms = [m for m in tr.encoder.net if isinstance(m, torch.nn.LayerNorm)]
+    assert len(norms) == tr.cfg.n_hidden and all(m.normalized_shape == (48,) for m in norms)
+    seen = []  # (a copy: the in-place ReLU overwrites the LayerNorm's output)
+    hooks = [m.register_forward_hook(lambda m, i, o: seen.append(o.detach().clone())) for m in norms]
+    x = 50.0 * torch.randn(64, tr.encoder.net[0].in_features)
+    tr.encoder.net(x)
+    for h in hooks:
+        h.remove()
+    for o in seen:
+        torch.testing.assert_close(o.mean(-1), torch.zeros(64), atol=1e-5, rtol=0)
+        torch.testing.assert_close(o.var(-1, unbiased=False), torch.ones(64), atol=1e-3, rtol=0)
+    assert all(np.isfinite(v) for v in tr.train_step().values())
+    plain = Trainer(_cfg(data_file), str(tmp_path / "plain"))
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.encoder.modules())
+
+
 def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tmp_path, monkeypatch):
     """The final meta-test of a sweep trial is still the run's one writer: another process is refused and
     ``sweep --plan`` shows it running, not "to evaluate"."""

@@ -24,7 +24,8 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "divergence": ("kl", "kl-exp"),
     "enc_out": ("tanh", "linear", "l2"),
     "enc_noise": ("none", "learned_var"),
-    "backbone": ("brac_sac", "td3bc"),
+    "backbone": ("brac_sac", "td3bc", "context_only"),
+    "enc_norm": ("none", "layernorm"),
     "dual_batches": ("same", "fresh"),
 }
 
@@ -63,8 +64,14 @@ class TrainConfig:
     # "learned_var": c^t = out(mu + sigma * eps) in training, sigma^2 = clamp(exp(l), 0.1, 10) with one learned
     # l per latent dim (UNICORN, BASELINES.md E1); eps = 0 when inferring contexts for acting
     enc_noise: str = "none"
+    # "layernorm": a LayerNorm (learned gain and bias) after each hidden layer's affine map, before its ReLU: keeps
+    # the last hidden features' scale fixed (Ant-Goal TCMRL's grew to norm ~46 with one common direction, which
+    # drove 17 of 20 tanh units to one sign for every task; docs/results.md session 26). "none": the lineage's MLP
+    enc_norm: str = "none"
     # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
-    backbone: str = "brac_sac"  # tcmrl.rl.BACKBONES
+    # tcmrl.rl.BACKBONES; "context_only": the method's context objectives alone, no actor-critic and nothing to
+    # meta-test (rl/context_only.py: the encoder of the full run at ~1/5 of its FLOPs on MuJoCo)
+    backbone: str = "brac_sac"
     lr: float = 3e-4
     gamma: float = 0.99
     reward_scale: float = 5.0
@@ -365,6 +372,15 @@ def check(cfg: TrainConfig) -> None:
     for k, options in CHOICES.items():
         if getattr(cfg, k) not in options:
             raise ConfigError(f"config field '{k}' must be one of {options}, got {getattr(cfg, k)!r}")
+    if cfg.backbone == "context_only":
+        from tcmrl.methods.base import ContextMethod
+
+        # a context the critic trains (E7) or periodic work that acts with the policy (GENTLE's relabelling)
+        # would learn from an untrained actor-critic here: not the method's contexts
+        uses_rl = [k for k in ("rl_context", "before_step") if getattr(cls, k) is not getattr(ContextMethod, k)]
+        if uses_rl:
+            raise ConfigError(f"config field 'backbone' = 'context_only': method '{cfg.method}' trains its contexts "
+                              f"with the actor-critic ({', '.join(uses_rl)}), which this backbone does not train")
     if cfg.malloc_mmap_threshold_mib < 0:
         raise ConfigError(f"config field 'malloc_mmap_threshold_mib' must be >= 0, got {cfg.malloc_mmap_threshold_mib}")
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay", "eval_seeds"):

@@ -202,6 +202,9 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
 
     agent = Agent.load(run_dir, device, test_variant=variant)
     cfg = agent.cfg
+    if cfg.backbone == "context_only":
+        raise ConfigError(f"{run_dir}: trained its contexts only (backbone 'context_only'): no policy to meta-test "
+                          "(its contexts: scripts/diagnose_context_terms.py, metrics.jsonl)")
     precision = effective_matmul_precision(cfg.matmul_precision, agent.device)  # the run's, as this machine runs it
     if threads or cfg.torch_threads:
         torch.set_num_threads(threads or cfg.torch_threads)

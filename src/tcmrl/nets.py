@@ -69,12 +69,15 @@ class MLP(nn.Sequential):
         return super().forward(x.reshape(-1, x.shape[-1])).reshape(*lead, -1)
 
 
-def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float | None = None) -> MLP:
-    """``n_hidden`` ReLU layers of width ``hidden`` then a linear output layer."""
+def mlp(in_dim: int, out_dim: int, hidden: int, n_hidden: int, out_scale: float | None = None,
+        layer_norm: bool = False) -> MLP:
+    """``n_hidden`` ReLU layers of width ``hidden`` then a linear output layer; ``layer_norm``: a LayerNorm
+    between each hidden layer's affine map and its ReLU."""
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(n_hidden):
-        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]  # in place: no extra activation buffer
+        layers += [nn.Linear(d, hidden), *([nn.LayerNorm(hidden)] if layer_norm else []),
+                   nn.ReLU(inplace=True)]  # in place: no extra activation buffer
         d = hidden
     last = nn.Linear(d, out_dim)
     if out_scale is not None:  # small last layer: outputs start near zero (as rlkit's init_w=3e-3)
@@ -138,20 +141,22 @@ class ContextEncoder(nn.Module):
     ``out="tanh"`` bounds every c^t to (-1, 1)^z, as every code base of the lineage does (SPEC §7);
     "linear" leaves it free; "l2" puts it on the unit sphere (CORRO). ``noise="learned_var"`` (UNICORN,
     BASELINES.md E1): with a ``generator``, c^t = out(mu + sigma * eps), sigma^2 = clamp(exp(l), 0.1, 10),
-    one learned l per latent dim (init 0); without one (contexts for acting), eps = 0. Sets of transitions
-    are aggregated by the method
-    (``ContextMethod.aggregate``; ``tcmrl.context``).
+    one learned l per latent dim (init 0); without one (contexts for acting), eps = 0. ``norm="layernorm"``:
+    a LayerNorm before each hidden ReLU (``TrainConfig.enc_norm``). Sets of transitions are aggregated by the
+    method (``ContextMethod.aggregate``; ``tcmrl.context``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh",
-                 noise: str = "none"):
+                 noise: str = "none", norm: str = "none"):
         super().__init__()
         if out not in ("tanh", "linear", "l2"):
             raise ValueError(f"encoder output must be 'tanh', 'linear' or 'l2', got {out!r}")
         if noise not in ("none", "learned_var"):
             raise ValueError(f"encoder noise must be 'none' or 'learned_var', got {noise!r}")
+        if norm not in ("none", "layernorm"):
+            raise ValueError(f"encoder norm must be 'none' or 'layernorm', got {norm!r}")
         self.out, self.noise = out, noise
-        self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden)
+        self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden, layer_norm=norm == "layernorm")
         if noise == "learned_var":
             self.log_var = nn.Parameter(torch.zeros(latent))
 
@@ -162,7 +167,7 @@ class ContextEncoder(nn.Module):
     @classmethod
     def from_config(cls, cfg, obs_dim: int, act_dim: int) -> ContextEncoder:
         return cls(obs_dim, act_dim, cfg.latent, cfg.enc_hidden or cfg.hidden, cfg.enc_layers or cfg.n_hidden,
-                   cfg.enc_out, cfg.enc_noise)
+                   cfg.enc_out, cfg.enc_noise, cfg.enc_norm)
 
     def variance(self) -> torch.Tensor:
         return self.log_var.exp().clamp(0.1, 10.0)

@@ -289,7 +289,8 @@ class Trainer:
         extra = [self.data.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng)  # D's own batches
                  for _ in range(self.cfg.dual_iters - 1)] if self.cfg.dual_batches == "fresh" else []
         rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra)
-        rl_loss.backward()
+        if rl_loss.requires_grad:  # (backbone "context_only": no RL loss)
+            rl_loss.backward()
         self.opt.step()
         self.backbone.after_step(rl_logs)
         logs.update(rl_logs, loss_context=method_loss.detach())
@@ -412,8 +413,9 @@ class Trainer:
                     means["steps_per_s"] = (self.step - s_last) / max(now - t_last, 1e-9)
                     t_last, s_last, acc = now, self.step, {}
                     log.log(self.step, means)
-                    bar.set_postfix({k: f"{means[k]:.3g}" for k in ("steps_per_s", "loss_q", "loss_context")})
-                if cfg.eval_every and self.step % cfg.eval_every == 0:
+                    bar.set_postfix({k: f"{means[k]:.3g}" for k in ("steps_per_s", "loss_q", "loss_context")
+                                     if k in means})
+                if cfg.eval_every and self.step % cfg.eval_every == 0 and cfg.backbone != "context_only":
                     res = self.evaluate("test", seed=self.step)
                     log.log(self.step, {"eval/return_ood": float(res["final_return"].mean())})
                 if self.step % cfg.checkpoint_every == 0 or self.step == end:
