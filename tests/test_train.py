@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -230,6 +231,16 @@ def test_context_only_trains_the_contexts_of_the_full_run_bit_for_bit(method, da
     for ra, rb in zip(rows_a, fb):
         assert {k: rb[k] for k in ctx_keys if k in rb} == {k: ra[k] for k in ctx_keys if k in rb}
     assert not any("eval/return_ood" in r for r in fb)
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "same_contexts.py")
+    script = lambda *runs: subprocess.run([sys.executable, path, *map(str, runs)], capture_output=True,  # noqa: E731
+                                          text=True)
+    same = script(tmp_path / "full", tmp_path / "ctx")
+    assert same.returncode == 0 and "identical at all 3 shared logged steps (10-30" in same.stdout, same
+    Trainer(dataclasses.replace(cfg("context_only"), seed=1), str(tmp_path / "other")).fit(progress=False)
+    other = script(tmp_path / "full", tmp_path / "other")
+    assert other.returncode == 1 and "identical through step None" in other.stdout, other
+    missing = script(tmp_path / "full", tmp_path / "nowhere")
+    assert missing.returncode == 2 and missing.stderr.count("\n") == 1 and "metrics.jsonl" in missing.stderr
     with pytest.raises(ConfigError, match="trained its contexts only"):
         evaluate_run(str(tmp_path / "ctx"))
     for other in ("corro", "anole", "gentle"):
