@@ -269,6 +269,39 @@ def test_layernorm_encoder_normalises_each_hidden_layer_before_its_relu(data_fil
     assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.encoder.modules())
 
 
+def test_preact_penalty_is_the_masked_mean_square_of_the_pre_tanh_outputs(data_file, tmp_path):
+    """``enc_preact_reg`` = w adds w * mean u^2 over the real context transitions of the batch (u: the encoder's
+    output before tanh) to the encoder's loss: the logged value against a loop over sequences and transitions of
+    one batch with padding in it; the step's context loss exceeds the unpenalised run's on that batch by exactly
+    w times it."""
+    w = 0.5
+    tr = Trainer(_cfg(data_file, enc_preact_reg=w), str(tmp_path / "reg"))
+    plain = Trainer(_cfg(data_file), str(tmp_path / "plain"))
+    rl, ctx = Trainer(_cfg(data_file), str(tmp_path / "draw")).sample()
+    ctx["mask"][0, 0, ctx["mask"].shape[2] // 2:] = False  # a sequence ended early: its tail is padding
+    ctx["mask"][1, 1, 3:] = False
+    tr.sample = plain.sample = lambda: ({k: v.clone() for k, v in rl.items()},  # noqa: E731
+                                        {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in ctx.items()})
+    B, J, T = ctx["mask"].shape
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for b in range(B):
+            for j in range(J):
+                for t in range(T):
+                    if ctx["mask"][b, j, t]:
+                        h = torch.cat([ctx["obs"][b, j, t], ctx["act"][b, j, t], ctx["ctx_rew"][b, j, t],
+                                       ctx["next_obs"][b, j, t]])
+                        total += float((tr.encoder.net(h[None])[0] ** 2).mean())
+                        n += 1
+    assert n < B * J * T
+    logs, logs0 = tr.train_step(), plain.train_step()
+    assert logs["enc_preact_sq"] == pytest.approx(total / n, rel=1e-5)
+    assert logs["loss_context"] - logs0["loss_context"] == pytest.approx(w * total / n, rel=1e-4)
+    assert "enc_preact_sq" not in logs0 and tr.encoder.preact is None
+    with pytest.raises(ConfigError, match="'enc_preact_reg' must be >= 0"):
+        _cfg(data_file, enc_preact_reg=-1.0)
+
+
 def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tmp_path, monkeypatch):
     """The final meta-test of a sweep trial is still the run's one writer: another process is refused and
     ``sweep --plan`` shows it running, not "to evaluate"."""

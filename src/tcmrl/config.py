@@ -68,6 +68,10 @@ class TrainConfig:
     # the last hidden features' scale fixed (Ant-Goal TCMRL's grew to norm ~46 with one common direction, which
     # drove 17 of 20 tanh units to one sign for every task; docs/results.md session 26). "none": the lineage's MLP
     enc_norm: str = "none"
+    # weight of a penalty mean(u^2) on the encoder's pre-activation outputs u (before tanh) over the context
+    # transitions of the batch, as policy_reg does for the policy's pre-tanh mean: its gradient does not vanish
+    # where tanh saturates, so a unit stuck at one sign for every task is pulled back (0: off, the lineage)
+    enc_preact_reg: float = 0.0
     # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
     # tcmrl.rl.BACKBONES; "context_only": the method's context objectives alone, no actor-critic and nothing to
     # meta-test (rl/context_only.py: the encoder of the full run at ~1/5 of its FLOPs on MuJoCo)
@@ -386,7 +390,7 @@ def check(cfg: TrainConfig) -> None:
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay", "eval_seeds"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
-    for k in ("enc_hidden", "enc_layers", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
+    for k in ("enc_hidden", "enc_layers", "enc_preact_reg", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
               "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden", "data_first_checkpoint",
               "data_last_checkpoint", "data_traj_per_checkpoint"):
         if getattr(cfg, k) < 0:

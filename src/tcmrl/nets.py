@@ -156,6 +156,7 @@ class ContextEncoder(nn.Module):
         if norm not in ("none", "layernorm"):
             raise ValueError(f"encoder norm must be 'none' or 'layernorm', got {norm!r}")
         self.out, self.noise = out, noise
+        self.keep_preact, self.preact = False, None  # (TrainConfig.enc_preact_reg: the trainer reads u here)
         self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden, layer_norm=norm == "layernorm")
         if noise == "learned_var":
             self.log_var = nn.Parameter(torch.zeros(latent))
@@ -176,6 +177,8 @@ class ContextEncoder(nn.Module):
         c = self.net(torch.cat([obs, act, rew, next_obs], -1))
         if self.noise == "learned_var" and generator is not None:
             c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator, device=c.device)
+        if self.keep_preact:
+            self.preact = c
         if self.out == "l2":  # on the unit sphere (CORRO's transition encoder)
             return torch.nn.functional.normalize(c, dim=-1)
         return torch.tanh(c) if self.out == "tanh" else c

@@ -190,6 +190,7 @@ class Trainer:
         _check_batch_fits(cfg, self.seq_len * self.concat, ds.obs_dim, ds.act_dim, self.device)
         self.agent = agent if agent is not None else Agent.build(cfg, ds.obs_dim, ds.act_dim, self.device)
         self.encoder, self.ac, self.method = self.agent.encoder, self.agent.ac, self.agent.method
+        self.encoder.keep_preact = cfg.enc_preact_reg > 0
         # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
         # point-robot step on 2 cores, measured), and none of torch.optim's import cost (tcmrl/optim.py)
         self.opt = Adam([*self.encoder.parameters(), *self.method.main_parameters(), *self.ac.rl_parameters()],
@@ -277,7 +278,13 @@ class Trainer:
     def _train_step(self) -> dict:
         self.method.before_step(self.step, self._step_view)  # (E5) periodic work (GENTLE's relabelling)
         batch = self.context_batch(*self.sample())
+        preact, self.encoder.preact = self.encoder.preact, None  # (before the method's loss, which may encode more)
         method_loss, logs = self.method.loss(batch)
+        if self.cfg.enc_preact_reg > 0:  # mean u^2 over the real context transitions (TrainConfig.enc_preact_reg)
+            m = batch.mask.to(preact.dtype)
+            u2 = (preact.pow(2).mean(-1) * m).sum() / m.sum().clamp_min(1.0)
+            method_loss = method_loss + self.cfg.enc_preact_reg * u2
+            logs["enc_preact_sq"] = u2.detach()
         logs.update(_context_spread(batch.c_seq.detach(), bounded=getattr(self.encoder, "out", "") == "tanh"))
         # The method's losses and the RL losses train disjoint parameters, so backpropagating the method's
         # loss now gives the same gradients as one backward of the sum, and frees the encoder's graph
