@@ -8,9 +8,14 @@ For a few meta-batches of the run's own sampler:
 - L_Cm's target against the context distance (Eq. 9 asks d_Cm^2 = ||c_i - c_j||^2): their means over the
   method's own pairs, by same-task pairs and different-task pairs, and the share of different-task pairs whose
   d_Cm is below the distance (there L_Cm pulls the two contexts together);
-- the Adam step of the encoder's output layer, |m_hat / sqrt(v_hat)| per row, live against constant units.
+- the Adam step of the encoder's output layer, |m_hat / sqrt(v_hat)| per row, live against constant units;
+- the last hidden layer's ReLU features (the output layer's input): their mean norm, the share of units that
+  are 0 for every transition of the batches, and the cosine of the output rows to the mean feature.
 
     python scripts/diagnose_context_terms.py runs/v2/cheetah-vel/tcmrl-full/seed0 [--batches 3]
+        [--checkpoint runs/v2/cheetah-vel/tcmrl-full/seed0/checkpoints/step-0002500.pt]
+
+``--checkpoint``: read a kept checkpoint (``keep_every``) instead of the run's latest.
 
 The run is opened read-only (no lock, nothing written), so a run still training can be read as it goes: its
 checkpoint is replaced atomically. It loads the run's whole dataset, as training does (cheetah `fast`: 3.4 GB).
@@ -19,6 +24,7 @@ checkpoint is replaced atomically. It loads the run's whole dataset, as training
 import dataclasses
 import os
 import sys
+import tempfile
 
 import numpy as np
 import torch
@@ -40,15 +46,31 @@ def main() -> None:
     p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
     p.add_argument("--batches", type=POSITIVE, default=3)
+    p.add_argument("--checkpoint", default="", help="a kept checkpoint of the run (default: its latest)")
     a = p.parse_args()
     torch.set_num_threads(1)
     cfg = load_config(f"{a.run}/config.json")
     if cfg.method != "tcmrl":
         raise TcmrlError(f"{a.run}/config.json: method {cfg.method!r}; this looks at TCMRL's terms")
-    tr = Trainer(cfg, a.run, resume=True, read_only=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = a.run
+        if a.checkpoint:  # the run's files beside the kept checkpoint, as the run directory's own would be
+            if not os.path.isfile(a.checkpoint):
+                raise TcmrlError(f"{a.checkpoint}: no such checkpoint")
+            for f in ("config.json", "split.json", "run.json"):
+                if os.path.exists(os.path.join(a.run, f)):
+                    os.symlink(os.path.abspath(os.path.join(a.run, f)), os.path.join(tmp, f))
+            os.symlink(os.path.abspath(a.checkpoint), os.path.join(tmp, "checkpoint.pt"))
+            run = tmp
+        tr = Trainer(cfg, run, resume=True, read_only=True)
+    report(tr, a)
+
+
+def report(tr, a) -> None:
     out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
-    cap = {}
+    cap, feats = {}, []
     out_layer.register_forward_hook(lambda m, i, o: cap.__setitem__("u", o))
+    out_layer.register_forward_hook(lambda m, i, o: feats.append(i[0].detach().reshape(-1, i[0].shape[-1])))
     base, grads, cm = tr.method.cfg, {k: [] for k in TERMS}, []
     for b_i in range(a.batches):
         rl, ctx = tr.sample()
@@ -97,6 +119,11 @@ def main() -> None:
         per_row = step.abs().mean(1)
         print(f"  Adam |m/sqrt(v)| of the output layer's rows: live {float(per_row[live].mean()):.3f}"
               + (f", constant {float(per_row[~live].mean()):.3f}" if (~live).any() else ""))
+    f = torch.cat(feats)
+    cos = torch.nn.functional.cosine_similarity(w.detach(), f.mean(0)[None], dim=-1).abs()
+    print(f"  last hidden features: mean norm {float(f.norm(dim=-1).mean()):.2f}, units 0 for every transition "
+          f"{float((f <= 0).all(0).double().mean()):.2f}; |cosine| of output rows to the mean feature: live "
+          f"{float(cos[live].mean()):.3f}" + (f", constant {float(cos[~live].mean()):.3f}" if (~live).any() else ""))
 
 
 if __name__ == "__main__":

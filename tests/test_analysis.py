@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -144,10 +145,11 @@ def test_context_diagnostic_scripts_read_a_checkpoint_as_evaluate_does(tiny_swee
     run = next(r for r in runs if "tcmrl" in r)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-    def script(name):
-        p = subprocess.run([sys.executable, os.path.join(root, "scripts", name), run], capture_output=True, text=True)
-        assert p.returncode == 0, p.stderr
-        return p.stdout
+    def script(name, *extra, rc=0):
+        p = subprocess.run([sys.executable, os.path.join(root, "scripts", name), run, *extra], capture_output=True,
+                           text=True)
+        assert p.returncode == rc, p.stderr
+        return p.stdout if rc == 0 else p.stderr
 
     z = np.load(os.path.join(run, "eval", "contexts.npz"))
     c = z["offline_contexts"]
@@ -160,6 +162,12 @@ def test_context_diagnostic_scripts_read_a_checkpoint_as_evaluate_does(tiny_swee
     assert "  sum    |g| / |g_sum| 1.000" in terms and "L_Cm pairs: same task d_Cm" in terms
     for t in ("L_r", "L_s", "L_Dm", "L_Cm", "L_For", "L_Back", "L_Inv"):
         assert f"  {t:6s} |g| / |g_sum| " in terms
+    assert "  last hidden features: mean norm " in terms
+    kept = os.path.join(os.path.dirname(run), "kept-copy.pt")  # a checkpoint outside the run (as checkpoints/)
+    shutil.copy(os.path.join(run, "checkpoint.pt"), kept)
+    assert script("diagnose_context_terms.py", "--checkpoint", kept) == terms  # the same state, the same read
+    err = script("diagnose_context_terms.py", "--checkpoint", kept + ".missing", rc=2)
+    assert err.count("\n") == 1 and "no such checkpoint" in err
 
 
 def test_sweep_local_and_report(tiny_sweep):
