@@ -302,6 +302,30 @@ def test_preact_penalty_is_the_masked_mean_square_of_the_pre_tanh_outputs(data_f
         _cfg(data_file, enc_preact_reg=-1.0)
 
 
+def test_replay_window_replays_a_kept_checkpoint_as_the_run_trained(data_file, tmp_path):
+    """scripts/replay_window.py from a kept checkpoint prints, step by step, the L_Cm the run logged at those
+    steps (it draws the run's batches); a bound on the encoder's gradient changes the steps after the first it
+    clips; a missing checkpoint is one line, exit 2."""
+    run = tmp_path / "run"
+    Trainer(_cfg(data_file, steps=12, log_every=1, checkpoint_every=4, keep_every=4, eval_every=0),
+            str(run)).fit(progress=False)
+    logged = {r["step"]: r["L_Cm"] for r in map(json.loads, open(run / "metrics.jsonl")) if "L_Cm" in r}
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "replay_window.py")
+    replay = lambda *a: subprocess.run([sys.executable, path, str(run), *map(str, a)],  # noqa: E731
+                                       capture_output=True, text=True)
+    out = replay(run / "checkpoints" / "step-0000004.pt", 8)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines()]
+    assert [int(r[0]) for r in rows] == list(range(5, 13))
+    assert [float(r[2]) for r in rows] == [round(logged[s], 3) for s in range(5, 13)]
+    norms = [float(r[6]) for r in rows]
+    clipped = replay(run / "checkpoints" / "step-0000004.pt", 8, "--clip-encoder-grad", min(norms[:4]) / 2)
+    assert clipped.returncode == 0 and clipped.stdout.splitlines()[0] == out.stdout.splitlines()[0]
+    assert clipped.stdout.splitlines()[1:] != out.stdout.splitlines()[1:]
+    missing = replay(run / "checkpoints" / "nope.pt", 2)
+    assert missing.returncode == 2 and missing.stderr.count("\n") == 1 and "no such checkpoint" in missing.stderr
+
+
 def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tmp_path, monkeypatch):
     """The final meta-test of a sweep trial is still the run's one writer: another process is refused and
     ``sweep --plan`` shows it running, not "to evaluate"."""
