@@ -52,18 +52,25 @@ def main() -> None:
     cfg = load_config(f"{a.run}/config.json")
     if cfg.method != "tcmrl":
         raise TcmrlError(f"{a.run}/config.json: method {cfg.method!r}; this looks at TCMRL's terms")
-    with tempfile.TemporaryDirectory() as tmp:
-        run = a.run
-        if a.checkpoint:  # the run's files beside the kept checkpoint, as the run directory's own would be
-            if not os.path.isfile(a.checkpoint):
-                raise TcmrlError(f"{a.checkpoint}: no such checkpoint")
-            for f in ("config.json", "split.json", "run.json"):
-                if os.path.exists(os.path.join(a.run, f)):
-                    os.symlink(os.path.abspath(os.path.join(a.run, f)), os.path.join(tmp, f))
-            os.symlink(os.path.abspath(a.checkpoint), os.path.join(tmp, "checkpoint.pt"))
-            run = tmp
-        tr = Trainer(cfg, run, resume=True, read_only=True)
+    tr = trainer_at(a.run, cfg, a.checkpoint) if a.checkpoint else Trainer(cfg, a.run, resume=True, read_only=True)
     report(tr, a)
+
+
+def trainer_at(run: str, cfg, checkpoint: str, changed: bool = False) -> Trainer:
+    """A read-only Trainer of ``run`` at ``checkpoint`` (a kept one): the run's files beside it in a temporary
+    directory, as the run directory's own would be; ``changed``: with ``cfg`` written as its config.json
+    (``replay_window.py``'s ``--set``) instead of the run's."""
+    if not os.path.isfile(checkpoint):
+        raise TcmrlError(f"{checkpoint}: no such checkpoint")
+    with tempfile.TemporaryDirectory() as tmp:
+        for f in ("split.json", "run.json") if changed else ("config.json", "split.json", "run.json"):
+            if os.path.exists(os.path.join(run, f)):
+                os.symlink(os.path.abspath(os.path.join(run, f)), os.path.join(tmp, f))
+        if changed:
+            with open(os.path.join(tmp, "config.json"), "w") as fh:
+                fh.write(cfg.to_json())
+        os.symlink(os.path.abspath(checkpoint), os.path.join(tmp, "checkpoint.pt"))
+        return Trainer(cfg, tmp, resume=True, read_only=True)
 
 
 def report(tr, a) -> None:

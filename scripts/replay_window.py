@@ -10,18 +10,15 @@ hidden layer's mean feature norm and the tanh units at one sign for the whole ba
         [--clip-encoder-grad 20]
 """
 
-import json
 import os
 import sys
-import tempfile
 
 import torch
+from diagnose_context_terms import trainer_at  # (scripts/: this file's directory is on sys.path)
 
 from tcmrl.cli import POSITIVE, _Parser
 from tcmrl.config import load_config, with_overrides
 from tcmrl.errors import TcmrlError
-from tcmrl.files import write_json
-from tcmrl.train import Trainer
 
 
 def main() -> None:
@@ -33,19 +30,12 @@ def main() -> None:
     p.add_argument("--clip-encoder-grad", type=float, default=0.0)
     a = p.parse_args()
     torch.set_num_threads(1)
-    if not os.path.isfile(a.checkpoint):
-        raise TcmrlError(f"{a.checkpoint}: no such checkpoint")
     cfg = load_config(os.path.join(a.run, "config.json"))
     items = dict(kv.split("=", 1) for kv in a.set if "=" in kv)
     if len(items) != len(a.set):
         raise TcmrlError("--set expects key=value")
     cfg = with_overrides(cfg, items, "--set", text=True)
-    with tempfile.TemporaryDirectory() as tmp:  # the run's files with the changed config beside the checkpoint
-        for f in ("split.json", "run.json"):
-            os.symlink(os.path.abspath(os.path.join(a.run, f)), os.path.join(tmp, f))
-        write_json(os.path.join(tmp, "config.json"), json.loads(cfg.to_json()))
-        os.symlink(os.path.abspath(a.checkpoint), os.path.join(tmp, "checkpoint.pt"))
-        tr = Trainer(cfg, tmp, resume=True, read_only=True)
+    tr = trainer_at(a.run, cfg, a.checkpoint, changed=True)
     out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
     seen = {}
     out_layer.register_forward_hook(lambda m, i, o: seen.update(f=i[0].detach(), u=o.detach()))
