@@ -302,6 +302,47 @@ def test_preact_penalty_is_the_masked_mean_square_of_the_pre_tanh_outputs(data_f
         _cfg(data_file, enc_preact_reg=-1.0)
 
 
+def test_encoder_gradient_bound_rescales_the_whole_encoder_gradient_before_the_step(data_file, tmp_path):
+    """``enc_grad_clip`` = x scales the encoder's gradient (every loss reaching it) by min(1, x / ||g||) before
+    the Adam step, one factor for all of its tensors; ``enc_grad_norm`` logs ||g|| before the bound, here against a
+    loop over the gradients of an unbounded trainer on the same batch. The actor-critic's gradient is untouched;
+    a frozen encoder (CORRO's RL phase) logs 0."""
+    seen = {}
+
+    def trainer(name, **kw):
+        tr = Trainer(_cfg(data_file, **kw), str(tmp_path / name))
+        enc, other = list(tr.encoder.parameters()), list(tr.ac.rl_parameters())
+        step = tr.opt.step
+
+        def record():  # the gradients as the optimiser receives them
+            seen[name] = ([p.grad.clone() for p in enc if p.grad is not None],
+                          [p.grad.clone() for p in other if p.grad is not None])
+            step()
+
+        tr.opt.step = record
+        return tr
+
+    free, bound = trainer("free"), trainer("bound", enc_grad_clip=1e-3)
+    logs_free, logs_bound = free.train_step(), bound.train_step()
+    g, g_rl = seen["free"]
+    norm = sum(float((t.double() ** 2).sum()) for t in g) ** 0.5
+    assert len(g) > 0 and norm > 1e-3  # the bound binds
+    assert logs_free["enc_grad_norm"] == pytest.approx(norm, rel=1e-5)
+    assert logs_bound["enc_grad_norm"] == pytest.approx(norm, rel=1e-5)
+    for a, b in zip(g, seen["bound"][0]):
+        torch.testing.assert_close(b, a * (1e-3 / norm), rtol=1e-4, atol=1e-12)
+    for a, b in zip(g_rl, seen["bound"][1]):  # the actor-critic's gradient is not bounded
+        torch.testing.assert_close(b, a, rtol=0, atol=0)
+    big = trainer("big", enc_grad_clip=1e6)  # a bound above the norm changes nothing
+    big.train_step()
+    for a, b in zip(g, seen["big"][0]):
+        torch.testing.assert_close(b, a, rtol=0, atol=0)
+    frozen = Trainer(_cfg(data_file, "corro", enc_grad_clip=1.0), str(tmp_path / "frozen"))
+    assert frozen.train_step()["enc_grad_norm"] == 0.0
+    with pytest.raises(ConfigError, match="'enc_grad_clip' must be >= 0"):
+        _cfg(data_file, enc_grad_clip=-1.0)
+
+
 def test_replay_window_replays_a_kept_checkpoint_as_the_run_trained(data_file, tmp_path):
     """scripts/replay_window.py from a kept checkpoint prints, step by step, the L_Cm the run logged at those
     steps (it draws the run's batches); a bound on the encoder's gradient changes the steps after the first it

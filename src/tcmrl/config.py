@@ -72,6 +72,10 @@ class TrainConfig:
     # transitions of the batch, as policy_reg does for the policy's pre-tanh mean: its gradient does not vanish
     # where tanh saturates, so a unit stuck at one sign for every task is pulled back (0: off, the lineage)
     enc_preact_reg: float = 0.0
+    # bound on the L2 norm of the encoder's whole gradient before each Adam step (torch's clip_grad_norm_; 0: off,
+    # the lineage). One burst of L_Cm (Eq. 9) sent Ant-Goal TCMRL's encoder gradient to norm ~1,000 against a usual
+    # 5-16 and left 15 of 20 tanh units at one sign; a bound of 10 kept them live in the replay (results.md s. 27)
+    enc_grad_clip: float = 0.0
     # -- offline actor-critic (SAC with BRAC, SPEC §3) ----------------------------------------
     # tcmrl.rl.BACKBONES; "context_only": the method's context objectives alone, no actor-critic and nothing to
     # meta-test (rl/context_only.py: the encoder of the full run at ~1/5 of its FLOPs on MuJoCo)
@@ -390,9 +394,9 @@ def check(cfg: TrainConfig) -> None:
     for k in ("meta_batch", "rl_batch", "n_ctx_traj", "hidden", "latent", "steps", "policy_delay", "eval_seeds"):
         if getattr(cfg, k) < 1:
             raise ConfigError(f"config field '{k}' must be >= 1, got {getattr(cfg, k)}")
-    for k in ("enc_hidden", "enc_layers", "enc_preact_reg", "dual_penalty", "alpha_lr", "eval_every", "torch_threads",
-              "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden", "data_first_checkpoint",
-              "data_last_checkpoint", "data_traj_per_checkpoint"):
+    for k in ("enc_hidden", "enc_layers", "enc_preact_reg", "enc_grad_clip", "dual_penalty", "alpha_lr", "eval_every",
+              "torch_threads", "adapt_episodes", "dual_iters", "ctx_len", "ctx_concat", "n_hidden",
+              "data_first_checkpoint", "data_last_checkpoint", "data_traj_per_checkpoint"):
         if getattr(cfg, k) < 0:
             raise ConfigError(f"config field '{k}' must be >= 0, got {getattr(cfg, k)}")
     if cfg.data_last_checkpoint and cfg.data_last_checkpoint < cfg.data_first_checkpoint:

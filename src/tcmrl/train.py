@@ -298,9 +298,15 @@ class Trainer:
         rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra)
         if rl_loss.requires_grad:  # (backbone "context_only": no RL loss)
             rl_loss.backward()
+        # the encoder's gradient from every loss that reaches it (the method's, and the critic's under E7), logged
+        # before any bound: a burst of it is what kills tanh units (TrainConfig.enc_grad_clip)
+        grads = [p.grad for p in self.encoder.parameters() if p.grad is not None]
+        g_norm = torch.nn.utils.get_total_norm(grads) if grads else torch.zeros((), device=self.device)
+        if self.cfg.enc_grad_clip > 0 and grads:
+            torch.nn.utils.clip_grads_with_norm_(self.encoder.parameters(), self.cfg.enc_grad_clip, g_norm)
         self.opt.step()
         self.backbone.after_step(rl_logs)
-        logs.update(rl_logs, loss_context=method_loss.detach())
+        logs.update(rl_logs, loss_context=method_loss.detach(), enc_grad_norm=g_norm.detach())
         return logs
 
     def release(self) -> None:
