@@ -33,8 +33,8 @@ def _cfg(data, method, **kw):
 # -- the seam ------------------------------------------------------------------------------------
 
 
-# diagnostics logged since the golden files were made (they read the contexts, change no loss)
-LOGGED_SINCE_GOLDEN = {"ctx_saturated_dims"}
+# diagnostics logged since the golden files were made (they read the contexts or the gradients, change no loss)
+LOGGED_SINCE_GOLDEN = {"ctx_saturated_dims", "enc_grad_norm"}
 
 
 def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
