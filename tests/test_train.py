@@ -933,7 +933,7 @@ def test_evidence_queue_runs_a_cpu_tagged_line_only_on_that_kind_of_cpu(tmp_path
 
 
 @pytest.mark.parametrize("grid", ["hopper-v2", "walker-v2", "ant-v2", "humanoid-v2", "humanoid-v2-tcmrl",
-                                  "humanoid-v2-focal"])
+                                  "humanoid-v2-focal", "hopper-v2-tcmrl", "hopper-v2-focal"])
 def test_mujoco_bench_configs_train_what_the_issue_10_grids_train(grid):
     """A family's bench config times the step its grid runs: every field that changes a gradient step is the
     same; only the run's length, logging, checkpoints kept, data path and the matmul precision the grid asks
