@@ -279,3 +279,45 @@ def test_brac_step_logs_divergence_and_alpha_moves_by_the_rule(tmp_path):
     logs = tr.train_step()
     assert {"divergence", "divergence_pi", "alpha"} <= set(logs)
     assert logs["alpha"] == pytest.approx(a0 + logs["divergence_pi"] - 0.05, rel=1e-5)
+
+
+def _dual_bias_probe():
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "dual_bias_probe.py")
+    spec = importlib.util.spec_from_file_location("dual_bias_probe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_dual_bias_probe_policy_has_the_kl_it_is_built_with():
+    """scripts/dual_bias_probe.py: pi's KL from beta, by Monte Carlo over both Gaussians' log-densities at pi's
+    pre-tanh samples (the tanh's Jacobian cancels), is the --kl asked for; a finite data set keeps beta's actions."""
+    mod = _dual_bias_probe()
+    for kl in (0.0, 0.05, 0.4):
+        probe = mod.Probe(5, 3, 4, tasks=6, states_per_task=500, pairs=0, kl=kl, std=0.37, seed=1)
+        sc, a_beta, (mean, log_std) = probe.batch(6, 500)
+        u = mean + log_std.exp() * torch.randn(mean.shape, generator=torch.Generator().manual_seed(2))
+        beta_mean = probe.beta_mean(sc)
+        log_n = lambda m: (-0.5 * ((u - m) / log_std.exp()) ** 2).sum(-1)  # noqa: E731 (equal stds, constants cancel)
+        assert (log_n(mean) - log_n(beta_mean)).mean().item() == pytest.approx(kl, abs=0.02)
+        assert sc.shape == (3000, 9) and a_beta.shape == (3000, 3) and a_beta.abs().max() < 1
+    fixed = mod.Probe(5, 3, 4, tasks=6, states_per_task=500, pairs=600, kl=0.0, std=0.37, seed=1)
+    assert fixed.fixed.shape == (6, 100, 3)
+    with pytest.raises(ValueError, match="--pairs"):
+        mod.Probe(5, 3, 4, tasks=6, states_per_task=50, pairs=600, kl=0.0, std=0.37, seed=1)
+
+
+def test_dual_bias_probe_orders_known_divergences():
+    """The backbone's dual critic, trained as update_dual trains it, reports a larger D̂ for a larger known KL."""
+    import argparse
+
+    mod = _dual_bias_probe()
+    base = dict(obs_dim=3, act_dim=2, latent=2, std=0.37, pairs=0, tasks=4, states_per_task=200, steps=300,
+                every=100, meta_batch=4, rl_batch=64, hidden=32, n_hidden=2, dual_lr=1e-3, dual_iters=3,
+                dual_penalty=5.0, seed=0)
+    near = mod.run(argparse.Namespace(**base, kl=0.0))[-1][1]
+    far = mod.run(argparse.Namespace(**base, kl=1.0))[-1][1]
+    assert far > near + 0.1, (near, far)
