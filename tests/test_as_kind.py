@@ -22,6 +22,11 @@ RECORDED = [
      "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
      "hashes": {"backward": "8e15081a3d117387", "elementwise": "2fe65f37933f508c", "matmul": "21f7a915c16006fc",
                 "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
+    {"where": "session 29: Intel Xeon @ 2.60GHz, native AVX-512; remade the Hopper file of sessions 8-15 bit for bit",
+     "kind": "AVX512", "vendor": "GenuineIntel",
+     "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
+     "hashes": {"backward": "6bcdbd3e970f1271", "elementwise": "a5a00e43a60dd7f6", "matmul": "e38ad3ac12f7f112",
+                "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
 ]
 NATIVE = torch.backends.cpu.get_cpu_capability()
 
@@ -36,6 +41,17 @@ def probe(*prefix, env=None) -> dict:
 @pytest.mark.skipif(NATIVE != "AVX2", reason=f"an AVX2 machine's check (this one runs {NATIVE} kernels)")
 def test_as_kind_avx2_changes_nothing_on_an_avx2_machine():
     assert probe(*AS_KIND, "AVX2") == probe()
+
+
+def test_native_kernels_match_the_recorded_ones_of_this_kind_of_machine():
+    """A machine of a recorded kind, vendor and versions has that entry's native fingerprints (it remakes the kept
+    runs' files of its kind)."""
+    got = probe()
+    same = [r for r in RECORDED if (r["kind"], r["vendor"], r["versions"]) == (got["kind"], got["vendor"],
+                                                                              got["versions"])]
+    if not same:
+        pytest.skip(f"no fingerprints recorded for {got['kind']} kernels on {got['vendor']} with {got['versions']}")
+    assert got["hashes"] == same[0]["hashes"], f"this machine does not reproduce {same[0]['where']}"
 
 
 def test_the_probe_sees_a_change_of_kernels():
