@@ -13,7 +13,7 @@ run() {  # family profile [out-dir [--set K=V ...]]
   shift $(( $# < 3 ? $# : 3 ))
   echo "== $(date -u +%FT%TZ) start $fam/$prof" >> "$log"
   /usr/bin/time -f "== wall %e s, max RSS %M KB" .venv/bin/tcmrl collect --family "$fam" --profile "$prof" \
-      --out "$out" --quiet "$@" >> "$log" 2>&1
+      --out "$out" --quiet --wait "$@" >> "$log" 2>&1  # --wait: another lane making this file is waited for
 }
 # Each family is one resumable call; pass family names to make only those (default: all, in this order).
 ALL="point-robot sparse-point-robot sparse-point-robot-pearl point-robot-wind cheetah-vel hopper-rand-params

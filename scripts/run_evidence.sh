@@ -88,7 +88,7 @@ fi
 run_grid() {  # one grid (or "data:FAMILY": make that dataset), then archive the grid's evaluated runs
   echo "== $(date -u +%FT%TZ) ${1/#data:/datasets } " >> "$log"
   case $1 in
-    data:*)  # a failed collection (e.g. refused: another lane is making that file) ends the line's job, not the lane
+    data:*)  # a failed collection ends the line's job, not the lane (another lane making that file is waited for)
       FAMILIES="${1#data:}" bash scripts/make_datasets.sh >> "$log" 2>&1 || echo "== datasets ${1#data:} failed" >> "$log"
       return ;;
   esac

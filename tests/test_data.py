@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -533,3 +534,41 @@ def test_a_collection_that_made_nothing_does_not_block_the_corrected_command(tmp
     (parts / "chunk000.state.pt").write_bytes(b"x")  # once something exists, another config is refused
     with pytest.raises(ConfigError, match="different config"):
         _claim_parts_dir(str(parts), make_config("point-robot", "quick", n_traj=4))
+
+
+
+def test_a_waiting_collector_takes_over_a_chunk_or_the_file_another_process_made(tmp_path, monkeypatch, unsharded):
+    """``collect(wait=True)`` (``tcmrl collect --wait``, which scripts/make_datasets.sh uses): a second lane that
+    needs the file another lane is collecting waits for that chunk instead of failing, then collects what is left
+    (the file is an unsharded run's); if the other process wrote the whole file meanwhile, it returns that file and
+    collects nothing."""
+    import importlib
+    import threading
+
+    from tcmrl.files import RunLock
+
+    collect_mod = importlib.import_module("tcmrl.data.collect")  # the module (tcmrl.data.collect is the function)
+
+    def waiting(out):
+        got = {}
+        t = threading.Thread(target=lambda: got.update(path=collect("point-robot", "quick", out_dir=out,
+                                                                     progress=False, wait=True, **SHARDED)))
+        t.start()
+        time.sleep(1.0)
+        assert t.is_alive() and not got  # waiting, not refused
+        return t, got
+
+    for case in ("takes over", "finds the file"):
+        out = str(tmp_path / case.replace(" ", "-"))
+        collect("point-robot", "quick", out_dir=out, progress=False, shard=(1, 4), **SHARDED)
+        parts, path = os.path.join(out, ".point-robot-quick.parts"), os.path.join(out, "point-robot-quick.h5")
+        with RunLock(parts, "dataset chunk", name=".lock-chunk000"):  # another process collects chunk 0
+            t, got = waiting(out)
+            if case == "finds the file":  # ... and writes the whole file before it lets go
+                shutil.copyfile(unsharded, path)
+                monkeypatch.setattr(collect_mod, "Collector", None)  # a collection from here on would fail
+        t.join(timeout=120)
+        assert got["path"] == path, case
+        _same_content(unsharded, path)
+        if case == "takes over":
+            assert not os.path.exists(parts)

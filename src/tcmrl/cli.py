@@ -98,7 +98,7 @@ def cmd_collect(args) -> int:
                 raise ConfigError(f"--shard must be i/n (e.g. 0/4), got {args.shard!r}") from None
             shard = (i, n)
         path = collect(args.family, args.profile, out_dir=args.out, progress=not args.quiet, shard=shard,
-                       backend=args.backend, workers=args.workers, **over)
+                       backend=args.backend, workers=args.workers, wait=args.wait, **over)
         if path is None:
             print(f"shard {args.shard} of {args.family} finished ({time.time() - t0:.1f} s); when every shard "
                   f"has, write the dataset with: tcmrl collect --family {args.family} --out {args.out} --merge")
@@ -414,6 +414,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     c.add_argument("--backend", default="local", help="local | ray (one Ray task per chunk, then merge; "
                    "RAY_ADDRESS joins a cluster, which needs a shared file system for --out)")
     c.add_argument("--workers", type=NONNEG, default=0, help="CPUs of a new local Ray instance (0 = all)")
+    c.add_argument("--wait", action="store_true", help="if another process is collecting the same file, wait "
+                   "for it and take its result (default: refuse at once)")
     c.set_defaults(func=cmd_collect)
 
     d = sub.add_parser("data", help="inspect or export a dataset file")

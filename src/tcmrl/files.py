@@ -76,16 +76,23 @@ class RunLock:
     """An exclusive lock on a directory (``.lock``, fcntl.flock): a second process writing the same run or
     chunk is refused at once instead of racing it; the OS releases the lock when the holder dies."""
 
-    def __init__(self, directory: str, what: str = "run directory", name: str = ".lock"):
-        self.path, self.what, self.fh = os.path.join(directory, name), what, None
+    def __init__(self, directory: str, what: str = "run directory", name: str = ".lock", wait: bool = False):
+        """``wait``: block until the holder releases the lock (saying so once on stderr) instead of refusing."""
+        self.path, self.what, self.fh, self.wait = os.path.join(directory, name), what, None, wait
 
     def __enter__(self):
         import fcntl
+        import sys
 
         self.fh = open(self.path, "a+")
         try:
             fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
+            if self.wait:
+                print(f"{os.path.dirname(self.path)}: another process is writing this {self.what}; waiting for it",
+                      file=sys.stderr, flush=True)
+                fcntl.flock(self.fh, fcntl.LOCK_EX)
+                return self
             self.fh.close()
             self.fh = None
             raise ConfigError(f"{os.path.dirname(self.path)}: another process is writing this {self.what} "

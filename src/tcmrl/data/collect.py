@@ -316,12 +316,14 @@ def dataset_path(out_dir: str, family: str, profile: str) -> str:
 
 def collect(family: str, profile: str | None = None, out_dir: str = "datasets", progress: bool = True,
             shard: tuple[int, int] | None = None, merge: bool = True, backend: str = "local", workers: int = 0,
-            **overrides) -> str | None:
+            wait: bool = False, **overrides) -> str | None:
     """Generate (or resume generating) the dataset of ``family`` at ``profile``; return its path.
 
     ``shard=(i, n)``: only the chunks k with k % n == i, and no merge (returns None). ``merge=False``:
     leave the part files (returns None). ``backend="ray"``: one Ray task per unfinished chunk
     (``workers`` CPUs on a new local instance, or the cluster at ``RAY_ADDRESS``), then merge.
+    A chunk (or the merge) that another process is writing is refused at once, unless ``wait``: then this
+    call waits for it and takes its result (two evidence lanes whose runs need one file).
     """
     cfg = make_config(family, profile, **overrides)
     if backend not in ("local", "ray"):
@@ -354,7 +356,10 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     for c in todo:
         # one writer per chunk: a second collection of the same file (two evidence lanes, a shard started twice)
         # is refused at once, not left to race this one's part files
-        with RunLock(parts_dir, "dataset chunk", name=f".lock-chunk{c.index:03d}"):
+        with RunLock(parts_dir, "dataset chunk", name=f".lock-chunk{c.index:03d}", wait=wait):
+            if os.path.exists(path):  # another process finished and merged everything while this one waited
+                bar.close()
+                return path if shard is None and merge else None
             if os.path.exists(c.part_path):  # finished by another process since ``todo`` was listed
                 continue
             bar.set_description(f"collect {family}/{cfg.profile} tasks {c.task_ids[0]}-{c.task_ids[-1]}")
@@ -372,7 +377,10 @@ def collect(family: str, profile: str | None = None, out_dir: str = "datasets", 
     bar.close()
     if shard is not None or not merge:
         return None
-    return _merge(family, cfg, fam, chunks, parts_dir, path, time.time() - t0)
+    with RunLock(parts_dir, "dataset merge", name=".lock-merge", wait=wait):
+        if os.path.exists(path):  # merged by the process this one waited for
+            return path
+        return _merge(family, cfg, fam, chunks, parts_dir, path, time.time() - t0)
 
 
 def merge_shards(family: str, profile: str | None = None, out_dir: str = "datasets", **overrides) -> str:
@@ -391,7 +399,8 @@ def merge_shards(family: str, profile: str | None = None, out_dir: str = "datase
     missing = [c.index for c in chunks if not os.path.exists(c.part_path)]
     if missing:
         raise DataError(f"{parts_dir}: chunks {missing} are not finished; run their shards first")
-    return _merge(family, cfg, fam, chunks, parts_dir, path, 0.0)
+    with RunLock(parts_dir, "dataset merge", name=".lock-merge"):
+        return _merge(family, cfg, fam, chunks, parts_dir, path, 0.0)
 
 
 def _claim_parts_dir(parts_dir: str, cfg: CollectConfig) -> None:
