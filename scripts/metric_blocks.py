@@ -1,34 +1,27 @@
 """Means of logged training metrics over blocks of steps, for runs side by side (a markdown table).
 
 Each block (steps b*N+1 .. (b+1)*N, by ``--every N``) averages the logged rows of ``metrics.jsonl`` whose step
-falls in it, per key; a key a run does not log is left blank. The rows of evaluations (no training terms) are
+falls in it, per key; a key a run does not log is left blank. The rows of evaluations (no context terms) are
 skipped. Usage errors and unreadable files are one line, exit 2.
 
     python scripts/metric_blocks.py evidence/v2/walker-rand-params/*-full/seed0 --keys alpha divergence_pi
 """
 
-import json
 import math
 import os
 import sys
+
+from same_contexts import read  # scripts/ is on sys.path when a script runs
 
 from tcmrl.cli import _Parser
 from tcmrl.errors import TcmrlError
 
 
 def blocks(run: str, keys: list[str], every: int) -> dict[int, dict[str, float]]:
-    """{last step of the block: {key: mean}} from ``run``/metrics.jsonl."""
-    path = os.path.join(run, "metrics.jsonl")
-    try:
-        with open(path) as fh:
-            rows = [json.loads(line) for line in fh if line.strip()]
-    except (OSError, ValueError) as e:
-        raise TcmrlError(f"{path}: cannot read ({type(e).__name__}: {e})") from None
+    """{last step of the block: {key: mean}} from ``run``/metrics.jsonl (its training rows, as same_contexts reads)."""
     sums: dict[int, dict[str, list[float]]] = {}
-    for r in rows:
-        if "loss_pi" not in r and "loss_context" not in r:  # an evaluation row
-            continue
-        end = math.ceil(int(r["step"]) / every) * every
+    for step, r in read(run).items():
+        end = math.ceil(step / every) * every
         for k in keys:
             v = r.get(k)
             if isinstance(v, (int, float)) and math.isfinite(v):

@@ -944,7 +944,7 @@ def test_save_figure_replaces_a_figure_whole_or_not_at_all(tmp_path):
     assert (tmp_path / "fig.pdf").read_bytes()[:5] == b"%PDF-"
 
 
-def test_metric_blocks_script_averages_each_block_as_a_loop_does(tmp_path):
+def test_metric_blocks_script_averages_each_block_as_a_loop_does(tmp_path, monkeypatch):
     """scripts/metric_blocks.py: per block of --every steps, the mean of each key over the training rows logged in
     it (evaluation rows and missing or non-finite values left out), against a loop over the rows."""
     import importlib.util
@@ -952,20 +952,21 @@ def test_metric_blocks_script_averages_each_block_as_a_loop_does(tmp_path):
     import sys
 
     path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts", "metric_blocks.py")
+    monkeypatch.syspath_prepend(os.path.dirname(path))  # as when the script runs: it imports same_contexts
     spec = importlib.util.spec_from_file_location("metric_blocks", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     rng = np.random.default_rng(0)
-    rows = [{"step": s, "loss_pi": 1.0, "alpha": float(rng.normal()), **({"d": float(rng.normal())} if s % 3 else {})}
-            for s in range(100, 1001, 100)]
-    rows.insert(4, {"step": 500, "eval/return_ood": 7.0, "alpha": 99.0})  # an evaluation row: not averaged
+    rows = [{"step": s, "loss_context": 1.0, "alpha": float(rng.normal()),
+             **({"d": float(rng.normal())} if s % 3 else {})} for s in range(100, 1001, 100)]
+    rows.insert(5, {"step": 500, "eval/return_ood": 7.0, "alpha": 99.0})  # an evaluation row: not averaged
     rows[7]["d"] = float("nan")
     (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     got = mod.blocks(str(tmp_path), ["alpha", "d"], every=300)
     want = {}
     for end in (300, 600, 900, 1200):
         for k in ("alpha", "d"):
-            vals = [r[k] for r in rows if "loss_pi" in r and end - 300 < r["step"] <= end and k in r
+            vals = [r[k] for r in rows if "loss_context" in r and end - 300 < r["step"] <= end and k in r
                     and np.isfinite(r[k])]
             if vals:
                 want.setdefault(end, {})[k] = sum(vals) / len(vals)
