@@ -9,7 +9,9 @@ backbone does it (``ActorCritic.update_dual``: ``dual_iters`` Adam steps at ``du
 the output penalty), on batches of ``meta_batch`` tasks x ``rl_batch`` rows. ``--pairs N`` gives beta a finite
 data set of N (s, a) pairs drawn once, as an offline dataset is (the critic sees each pair many times); 0 draws
 fresh beta actions for every batch. Printed per window: the mean D̂ at the policy's own sample after D's steps
-(the value alpha follows, logged as ``divergence_pi``) beside the true KL.
+(the value alpha follows, logged as ``divergence_pi``) beside the true KL, and with ``--pairs`` also D̂ on the same
+batch's states with fresh beta actions in place of the data set's (actions D never trained on: the estimate
+without what D learnt of the data set's own pairs).
 
     python scripts/dual_bias_probe.py --obs-dim 11 --act-dim 3 --kl 0 --pairs 240000 --steps 3000
 
@@ -65,20 +67,23 @@ class Probe:
         return torch.tanh(mean + self.std * torch.randn(mean.shape, generator=self.g))
 
     def batch(self, meta_batch, rows):
-        """(sc, a_beta, (pi's pre-tanh mean, log_std)) flattened to meta_batch * rows."""
+        """(sc, a_beta, (pi's pre-tanh mean, log_std), fresh beta actions at the same states) flattened to
+        meta_batch * rows."""
         tasks, n = self.obs.shape[:2]
         t = torch.randperm(tasks, generator=self.g)[:meta_batch][:, None].expand(-1, rows)
         i = torch.randint(n, (meta_batch, rows), generator=self.g)
         sc = self._sc(t, i)
         mean = self.beta_mean(sc)
-        a_beta = self.fixed[t, i] if self.fixed is not None else self._sample(mean)
+        fresh = self._sample(mean)
+        a_beta = self.fixed[t, i] if self.fixed is not None else fresh
         flat = lambda x: x.reshape(meta_batch * rows, -1)  # noqa: E731
         pi_mean = flat(mean + self.delta)
-        return flat(sc), flat(a_beta), (pi_mean, torch.full_like(pi_mean, math.log(self.std)))
+        return flat(sc), flat(a_beta), (pi_mean, torch.full_like(pi_mean, math.log(self.std))), flat(fresh)
 
 
-def run(a, report=None) -> list[tuple[int, float]]:
-    """The probe's windows as (last step, mean D̂); ``report(step, d)`` is called as each one ends."""
+def run(a, report=None) -> list[tuple[int, float, float]]:
+    """The probe's windows as (last step, mean D̂, mean D̂ with fresh beta actions); ``report(step, d, d_fresh)``
+    is called as each one ends."""
     torch.manual_seed(a.seed)
     probe = Probe(a.obs_dim, a.act_dim, a.latent, a.tasks, a.states_per_task, a.pairs, a.kl, a.std, a.seed)
     ac = ActorCritic(a.obs_dim, a.act_dim, a.latent, a.hidden, a.n_hidden)
@@ -86,13 +91,14 @@ def run(a, report=None) -> list[tuple[int, float]]:
     opt = Adam(ac.dual.parameters(), a.dual_lr)
     out, window = [], []
     for step in range(1, a.steps + 1):
-        sc, a_beta, dist = probe.batch(a.meta_batch, a.rl_batch)
+        sc, a_beta, dist, fresh = probe.batch(a.meta_batch, a.rl_batch)
         ac.update_dual(sc, a_beta, cfg, opt, probe.g, dist=dist)
         with torch.no_grad():  # D̂ at the policy's own sample after D's steps (what alpha follows)
             a_pi = ac.pi(sc, generator=probe.g, dist=dist)[0]
-            window.append(float(ac.dual_estimate(sc, a_beta, a_pi, "kl")))
+            window.append((float(ac.dual_estimate(sc, a_beta, a_pi, "kl")),
+                           float(ac.dual_estimate(sc, fresh, a_pi, "kl")) if a.pairs else math.nan))
         if step % a.every == 0:
-            out.append((step, sum(window) / len(window)))
+            out.append((step, *(sum(w) / len(w) for w in zip(*window))))
             window = []
             if report:
                 report(*out[-1])
@@ -128,9 +134,11 @@ def main() -> int:
     torch.set_num_threads(a.threads)
     t0 = time.time()
     print(f"# KL(pi || beta) = {a.kl}, pairs = {a.pairs or 'fresh'}, {a.obs_dim}+{a.latent}-D states, "
-          f"{a.act_dim}-D actions, {a.meta_batch}x{a.rl_batch} rows\nstep  mean D̂ over the window  (s)", flush=True)
+          f"{a.act_dim}-D actions, {a.meta_batch}x{a.rl_batch} rows\n"
+          "step  mean D̂ over the window  (with fresh beta actions)  (s)", flush=True)
     try:
-        run(a, lambda step, d: print(f"{step:5d}  {d:.4f}  ({time.time() - t0:.0f})", flush=True))
+        run(a, lambda step, d, d_fresh: print(f"{step:5d}  {d:.4f}  ({d_fresh:.4f})  ({time.time() - t0:.0f})",
+                                              flush=True))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -298,14 +298,17 @@ def test_dual_bias_probe_policy_has_the_kl_it_is_built_with():
     mod = _dual_bias_probe()
     for kl in (0.0, 0.05, 0.4):
         probe = mod.Probe(5, 3, 4, tasks=6, states_per_task=500, pairs=0, kl=kl, std=0.37, seed=1)
-        sc, a_beta, (mean, log_std) = probe.batch(6, 500)
+        sc, a_beta, (mean, log_std), fresh = probe.batch(6, 500)
         u = mean + log_std.exp() * torch.randn(mean.shape, generator=torch.Generator().manual_seed(2))
         beta_mean = probe.beta_mean(sc)
         log_n = lambda m: (-0.5 * ((u - m) / log_std.exp()) ** 2).sum(-1)  # noqa: E731 (equal stds, constants cancel)
         assert (log_n(mean) - log_n(beta_mean)).mean().item() == pytest.approx(kl, abs=0.02)
-        assert sc.shape == (3000, 9) and a_beta.shape == (3000, 3) and a_beta.abs().max() < 1
+        assert sc.shape == (3000, 9) and a_beta.shape == fresh.shape == (3000, 3) and a_beta.abs().max() < 1
     fixed = mod.Probe(5, 3, 4, tasks=6, states_per_task=500, pairs=600, kl=0.0, std=0.37, seed=1)
     assert fixed.fixed.shape == (6, 100, 3)
+    _, a_data, _, a_new = fixed.batch(6, 50)  # the data set's actions, and new ones of beta at the same states
+    assert all(any(torch.equal(a, b) for b in fixed.fixed.reshape(-1, 3)) for a in a_data[:20])
+    assert not torch.equal(a_data, a_new)
     with pytest.raises(ValueError, match="--pairs"):
         mod.Probe(5, 3, 4, tasks=6, states_per_task=50, pairs=600, kl=0.0, std=0.37, seed=1)
 
@@ -318,6 +321,8 @@ def test_dual_bias_probe_orders_known_divergences():
     base = dict(obs_dim=3, act_dim=2, latent=2, std=0.37, pairs=0, tasks=4, states_per_task=200, steps=300,
                 every=100, meta_batch=4, rl_batch=64, hidden=32, n_hidden=2, dual_lr=1e-3, dual_iters=3,
                 dual_penalty=5.0, seed=0)
-    near = mod.run(argparse.Namespace(**base, kl=0.0))[-1][1]
-    far = mod.run(argparse.Namespace(**base, kl=1.0))[-1][1]
-    assert far > near + 0.1, (near, far)
+    near = mod.run(argparse.Namespace(**base, kl=0.0))[-1]
+    far = mod.run(argparse.Namespace(**base, kl=1.0))[-1]
+    assert far[1] > near[1] + 0.1 and math.isnan(near[2]), (near, far)  # (no data set: no second reading)
+    fixed = mod.run(argparse.Namespace(**{**base, "pairs": 400, "steps": 100}, kl=1.0))[-1]
+    assert fixed[2] > 0.1 and abs(fixed[1] - fixed[2]) < 0.2, fixed  # both readings see the policy's shift
