@@ -977,3 +977,50 @@ def test_metric_blocks_script_averages_each_block_as_a_loop_does(tmp_path, monke
     bad = subprocess.run([sys.executable, path, str(tmp_path / "none"), "--keys", "alpha"], capture_output=True,
                          text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "metrics.jsonl" in bad.stderr
+
+
+def test_dual_heldout_script_reads_the_estimator_on_both_splits(tiny_sweep, monkeypatch):
+    """scripts/dual_heldout.py: D̂ on the training tasks and on the test tasks; with the dual critic's output held
+    at a constant t, both read the "kl" form's closed value -softplus(t) + log softplus(t) + 1 exactly, the same
+    draws give the same reading, and a run that trains no dual critic is refused in one line."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    from tcmrl.config import load_config
+    from tcmrl.train import Trainer
+
+    _, runs = tiny_sweep
+    run = next(r for r in runs if "tcmrl" in r)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(root, "scripts", "dual_heldout.py")
+    monkeypatch.syspath_prepend(os.path.join(root, "scripts"))
+    spec = importlib.util.spec_from_file_location("dual_heldout", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    tr = Trainer(load_config(f"{run}/config.json"), run, resume=True, read_only=True)
+    first = mod.split_estimates(tr, 3, seed=1)
+    assert first == mod.split_estimates(tr, 3, seed=1) and first != mod.split_estimates(tr, 3, seed=2)
+    assert len(first["train"]) == len(first["test"]) == 3
+    last = [m for m in tr.ac.dual.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(0.3)
+    t = torch.tensor(0.3)
+    closed = float(-torch.nn.functional.softplus(t) + torch.log(torch.nn.functional.softplus(t) + 1e-8) + 1)
+    for split, est in mod.split_estimates(tr, 2).items():
+        assert est == pytest.approx([closed] * 2, abs=1e-6), split
+
+    p = subprocess.run([sys.executable, path, run], capture_output=True, text=True)  # point-robot: no BRAC
+    assert p.returncode == 2 and p.stderr.count("\n") == 1 and "trains no dual critic" in p.stderr, p.stderr
+    with_dual = os.path.join(os.path.dirname(run), "with-dual")
+    shutil.copytree(run, with_dual)
+    d = json.load(open(os.path.join(with_dual, "config.json")))
+    d["brac"] = True  # (its dual critic is in the checkpoint either way)
+    json.dump(d, open(os.path.join(with_dual, "config.json"), "w"))
+    p = subprocess.run([sys.executable, path, with_dual, "--batches", "2"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0].startswith(f"{with_dual}: step 6, alpha ") and lines[1].startswith("  train: D̂ ")
+    assert lines[2].startswith("  test: D̂ ") and lines[3].startswith("  train - test: ")
