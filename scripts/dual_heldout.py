@@ -11,11 +11,20 @@ D̂ with fresh policy samples, each task with its own offline context as in trai
   generalises reads there what it reads on the training tasks, up to the tasks' shift).
 
     python scripts/dual_heldout.py runs/v2/hopper-rand-params/tcmrl-full/seed0 [--batches 8] [--seed 0]
-        [--checkpoint RUN/checkpoints/step-0010000.pt]
+        [--checkpoint RUN/checkpoints/step-0010000.pt] [--refit STEPS --holdout 0.2 --every 500]
+
+``--refit STEPS``: the test tasks differ from the training tasks in dynamics as well, so the split above bounds
+the memorised share without measuring it. The refit measures it on the training tasks alone: a dual critic of the
+run's shape, freshly initialised, is trained as ``update_dual`` trains it (the run's ``dual_iters``, ``dual_lr``,
+penalty, fresh policy samples) against the checkpoint's fixed policy and contexts, on a random ``1 - holdout`` of
+each training task's trajectories; every ``--every`` steps it prints D̂ on those (seen) trajectories and on the
+held-out rest of the same tasks. Seen above held-out is the critic learning the data set's pairs; held-out D̂ is the
+bound's reading of KL(pi || beta) itself.
 
 The run is opened read-only (no lock, nothing written): a run still training can be read as it goes.
 """
 
+import copy
 import os
 import sys
 
@@ -27,7 +36,8 @@ from tcmrl.cli import POSITIVE, _Parser
 from tcmrl.config import load_config
 from tcmrl.data.sampler import TaskData
 from tcmrl.errors import TcmrlError
-from tcmrl.rl.brac_sac import rl_inputs
+from tcmrl.optim import Adam
+from tcmrl.rl.brac_sac import ActorCritic, rl_inputs
 from tcmrl.train import Trainer
 
 
@@ -62,13 +72,100 @@ def split_estimates(tr: Trainer, batches: int, seed: int = 0) -> dict[str, list[
     return out
 
 
+def trajectory_split(data: TaskData, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random ``holdout`` share of each task's trajectories (at least one, at least one kept): ``(perm, n_seen)``,
+    ``perm[k]`` task k's trajectory indices shuffled, its first ``n_seen[k]`` the seen ones, the rest held out."""
+    if (data.counts < 2).any():
+        raise TcmrlError("--holdout: every training task needs 2 trajectories or more")
+    rng = np.random.default_rng([seed, 7])
+    perm = np.stack([np.concatenate([rng.permutation(c), np.zeros(data.max_traj - c, np.int64)])
+                     for c in data.counts])
+    n_seen = np.clip(np.round(data.counts * (1 - holdout)).astype(np.int64), 1, data.counts - 1)
+    return perm, n_seen
+
+
+def sample_from(data: TaskData, rows, n: int, perm, lo, hi, rng) -> dict:
+    """``n`` random valid transitions of each task row from its trajectories ``perm[k, lo[k]:hi[k]]``."""
+    rows = np.asarray(rows)
+    u = rng.random((2, len(rows), n), dtype=np.float32)
+    pos = lo[rows, None] + (u[0] * (hi - lo)[rows, None]).astype(np.int64)
+    traj = rows[:, None] * data.max_traj + np.take_along_axis(perm[rows], pos, 1)
+    t = (u[1] * data.lengths.take(traj)).astype(np.int64)
+    return data.gather(traj * data.horizon + t)
+
+
+@torch.no_grad()
+def task_contexts(tr: Trainer, seed: int) -> torch.Tensor:
+    """One offline context per training task (n_tasks, latent), from its own windows, as training infers it."""
+    cfg, out = tr.cfg, []
+    rng, gen = np.random.default_rng([seed, 3]), torch.Generator(tr.device).manual_seed(seed)
+    all_rows = np.arange(tr.data.n_tasks)
+    for rows in np.array_split(all_rows, int(np.ceil(len(all_rows) / cfg.meta_batch))):
+        w = tr.data.sample_windows(rows, cfg.n_ctx_traj * tr.concat, cfg.ctx_len or None, rng)
+        T = tr.seq_len * tr.concat
+        ctx = {k: v.reshape(len(rows), cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
+        ctx = tr.method.prepare_context(ctx, rows, rng)
+        ctx["rows"] = rows
+        rl = tr.data.sample_transitions(rows, 1, rng)
+        out.append(tr.method.rl_context(tr.context_batch(rl, ctx, rng, gen))[0])
+    return torch.cat(out)
+
+
+def refit(tr: Trainer, steps: int, holdout: float, every: int, seed: int = 0, batches: int = 4):
+    """Train a fresh dual critic on the seen trajectories (module docstring); yields ``(step, D̂ seen, D̂ held
+    out)`` at step 0 and every ``every`` steps, each over the same ``batches`` meta-batches of each side."""
+    cfg, data = tr.cfg, tr.data
+    perm, n_seen = trajectory_split(data, holdout, seed)
+    zero = np.zeros_like(n_seen)
+    c = task_contexts(tr, seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        fresh = ActorCritic(data.field_dims()["obs"], data.field_dims()["act"], cfg.latent, cfg.hidden,
+                            cfg.n_hidden, cfg.alpha_init).dual.to(tr.device)
+    ac = copy.deepcopy(tr.ac)  # the run's policy, a fresh critic: update_dual trains only ``ac.dual``
+    ac.dual = fresh
+    opt = Adam(fresh.parameters(), cfg.dual_lr)
+    B = min(cfg.meta_batch, data.n_tasks)
+
+    def inputs(rows, sides, rng):
+        rl = sample_from(data, rows, cfg.rl_batch, perm, *sides, rng)
+        sc = torch.cat([rl["obs"], c[torch.as_tensor(rows, device=c.device)][:, None].expand(
+            -1, cfg.rl_batch, -1)], -1)
+        return sc.reshape(len(rows) * cfg.rl_batch, -1), rl["act"].reshape(len(rows) * cfg.rl_batch, -1)
+
+    def read(sides, tag):
+        est = []
+        with torch.no_grad():
+            for b in range(batches):
+                rng, gen = np.random.default_rng([seed, tag, b]), torch.Generator(tr.device).manual_seed(b)
+                sc, a = inputs(rng.choice(data.n_tasks, B, replace=False), sides, rng)
+                est.append(float(ac.dual_estimate(sc, a, ac.pi(sc, generator=gen)[0], cfg.divergence)))
+        return float(np.mean(est))
+
+    seen, held = (zero, n_seen), (n_seen, data.counts)
+    rng, gen = np.random.default_rng([seed, 11]), torch.Generator(tr.device).manual_seed(seed + 1)
+    yield 0, read(seen, 1), read(held, 2)
+    for step in range(1, steps + 1):
+        sc, a = inputs(rng.choice(data.n_tasks, B, replace=False), seen, rng)
+        with torch.no_grad():
+            dist = tuple(x.detach() for x in ac.pi_dist(sc))
+        ac.update_dual(sc, a, cfg, opt, gen, dist=dist)
+        if step % every == 0 or step == steps:
+            yield step, read(seen, 1), read(held, 2)
+
+
 def main() -> None:
     p = _Parser(prog=os.path.basename(__file__))  # the CLI's: usage errors are one line, exit 2
     p.add_argument("run")
     p.add_argument("--batches", type=POSITIVE, default=8)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--checkpoint", default="", help="a kept checkpoint of the run (default: its latest)")
+    p.add_argument("--refit", type=int, default=0, help="train a fresh dual critic for this many steps (above)")
+    p.add_argument("--holdout", type=float, default=0.2)
+    p.add_argument("--every", type=POSITIVE, default=500)
     a = p.parse_args()
+    if a.refit < 0 or not 0 < a.holdout < 1:
+        p.error("--refit must be >= 0 and --holdout in (0, 1)")
     torch.set_num_threads(1)
     cfg = load_config(f"{a.run}/config.json")
     if not (cfg.brac or cfg.train_dual_without_brac) or cfg.backbone != "brac_sac":
@@ -81,6 +178,10 @@ def main() -> None:
     for name, e in est.items():
         print(f"  {name}: D̂ {np.mean(e):.4f} ± {np.std(e) / np.sqrt(len(e)):.4f} over {len(e)} meta-batches")
     print(f"  train - test: {np.mean(est['train']) - np.mean(est['test']):.4f}")
+    if a.refit:
+        print(f"  refit: a fresh dual critic on {1 - a.holdout:.0%} of each training task's trajectories")
+        for step, d_seen, d_held in refit(tr, a.refit, a.holdout, a.every, a.seed):
+            print(f"    step {step}: D̂ seen {d_seen:.4f}, held out {d_held:.4f}", flush=True)
 
 
 if __name__ == "__main__":
