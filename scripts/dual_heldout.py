@@ -72,28 +72,6 @@ def split_estimates(tr: Trainer, batches: int, seed: int = 0) -> dict[str, list[
     return out
 
 
-def trajectory_split(data: TaskData, holdout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A random ``holdout`` share of each task's trajectories (at least one, at least one kept): ``(perm, n_seen)``,
-    ``perm[k]`` task k's trajectory indices shuffled, its first ``n_seen[k]`` the seen ones, the rest held out."""
-    if (data.counts < 2).any():
-        raise TcmrlError("--holdout: every training task needs 2 trajectories or more")
-    rng = np.random.default_rng([seed, 7])
-    perm = np.stack([np.concatenate([rng.permutation(c), np.zeros(data.max_traj - c, np.int64)])
-                     for c in data.counts])
-    n_seen = np.clip(np.round(data.counts * (1 - holdout)).astype(np.int64), 1, data.counts - 1)
-    return perm, n_seen
-
-
-def sample_from(data: TaskData, rows, n: int, perm, lo, hi, rng) -> dict:
-    """``n`` random valid transitions of each task row from its trajectories ``perm[k, lo[k]:hi[k]]``."""
-    rows = np.asarray(rows)
-    u = rng.random((2, len(rows), n), dtype=np.float32)
-    pos = lo[rows, None] + (u[0] * (hi - lo)[rows, None]).astype(np.int64)
-    traj = rows[:, None] * data.max_traj + np.take_along_axis(perm[rows], pos, 1)
-    t = (u[1] * data.lengths.take(traj)).astype(np.int64)
-    return data.gather(traj * data.horizon + t)
-
-
 @torch.no_grad()
 def task_contexts(tr: Trainer, seed: int) -> torch.Tensor:
     """One offline context per training task (n_tasks, latent), from its own windows, as training infers it."""
@@ -115,8 +93,10 @@ def refit(tr: Trainer, steps: int, holdout: float, every: int, seed: int = 0, ba
     """Train a fresh dual critic on the seen trajectories (module docstring); yields ``(step, D̂ seen, D̂ held
     out)`` at step 0 and every ``every`` steps, each over the same ``batches`` meta-batches of each side."""
     cfg, data = tr.cfg, tr.data
-    perm, n_seen = trajectory_split(data, holdout, seed)
-    zero = np.zeros_like(n_seen)
+    try:  # (the split dual_holdout makes: TaskData.split_trajectories)
+        seen, held = (d.to(tr.device) for d in data.split_trajectories(holdout, seed))
+    except ValueError as e:
+        raise TcmrlError(f"--holdout: {e}") from None
     c = task_contexts(tr, seed)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -127,22 +107,21 @@ def refit(tr: Trainer, steps: int, holdout: float, every: int, seed: int = 0, ba
     opt = Adam(fresh.parameters(), cfg.dual_lr)
     B = min(cfg.meta_batch, data.n_tasks)
 
-    def inputs(rows, sides, rng):
-        rl = sample_from(data, rows, cfg.rl_batch, perm, *sides, rng)
+    def inputs(rows, side, rng):
+        rl = side.sample_transitions(rows, cfg.rl_batch, rng)
         sc = torch.cat([rl["obs"], c[torch.as_tensor(rows, device=c.device)][:, None].expand(
             -1, cfg.rl_batch, -1)], -1)
         return sc.reshape(len(rows) * cfg.rl_batch, -1), rl["act"].reshape(len(rows) * cfg.rl_batch, -1)
 
-    def read(sides, tag):
+    def read(side, tag):
         est = []
         with torch.no_grad():
             for b in range(batches):
                 rng, gen = np.random.default_rng([seed, tag, b]), torch.Generator(tr.device).manual_seed(b)
-                sc, a = inputs(rng.choice(data.n_tasks, B, replace=False), sides, rng)
+                sc, a = inputs(rng.choice(data.n_tasks, B, replace=False), side, rng)
                 est.append(float(ac.dual_estimate(sc, a, ac.pi(sc, generator=gen)[0], cfg.divergence)))
         return float(np.mean(est))
 
-    seen, held = (zero, n_seen), (n_seen, data.counts)
     rng, gen = np.random.default_rng([seed, 11]), torch.Generator(tr.device).manual_seed(seed + 1)
     yield 0, read(seen, 1), read(held, 2)
     for step in range(1, steps + 1):

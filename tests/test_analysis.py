@@ -1026,9 +1026,10 @@ def test_dual_heldout_script_reads_the_estimator_on_both_splits(tiny_sweep, monk
     assert lines[2].startswith("  test: D̂ ") and lines[3].startswith("  train - test: ")
 
 
-def test_dual_heldout_refit_trains_a_fresh_critic_on_seen_trajectories_only(tiny_sweep, monkeypatch):
-    """scripts/dual_heldout.py --refit: each task's trajectories split at random into seen and held out (disjoint,
-    covering all); the refit's batches come only from the side asked for; the run's own critic is left as it is."""
+def test_dual_heldout_refit_trains_a_fresh_critic_and_leaves_the_run_as_it_is(tiny_sweep, monkeypatch):
+    """scripts/dual_heldout.py --refit: a fresh dual critic trained on the kept side of dual_holdout's split
+    (TaskData.split_trajectories, tested in test_backbone.py), read on both sides; the same draws give the same
+    readings, the critic moves, and the run's own critic is left as it is."""
     import importlib.util
 
     from tcmrl.config import load_config
@@ -1042,31 +1043,6 @@ def test_dual_heldout_refit_trains_a_fresh_critic_on_seen_trajectories_only(tiny
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     tr = Trainer(load_config(f"{run}/config.json"), run, resume=True, read_only=True)
-    data = tr.data
-    perm, n_seen = mod.trajectory_split(data, 0.25, seed=0)
-    for k, c in enumerate(data.counts):
-        assert sorted(perm[k, :c]) == list(range(c)) and 1 <= n_seen[k] < c
-        assert n_seen[k] == max(1, min(c - 1, round(c * 0.75)))
-    assert not np.array_equal(perm, mod.trajectory_split(data, 0.25, seed=1)[0])
-
-    class Indices:  # the data with gather returning the rows it was asked for
-        max_traj, horizon, lengths = data.max_traj, data.horizon, data.lengths
-
-        @staticmethod
-        def gather(idx):
-            return idx
-
-    rows = np.arange(data.n_tasks)
-    zero = np.zeros_like(n_seen)
-    for lo, hi in ((zero, n_seen), (n_seen, data.counts)):
-        idx = mod.sample_from(Indices, rows, 200, perm, lo, hi, np.random.default_rng(0))
-        traj, t = idx // data.horizon, idx % data.horizon
-        assert (traj // data.max_traj == rows[:, None]).all()
-        for k in rows:
-            side = set(perm[k, lo[k]:hi[k]].tolist())
-            assert set((traj[k] % data.max_traj).tolist()) <= side
-            assert (t[k] < data.lengths[k, traj[k] % data.max_traj]).all()
-
     before = {k: v.clone() for k, v in tr.ac.dual.state_dict().items()}
     out = list(mod.refit(tr, 4, 0.25, 2, seed=0, batches=2))
     assert [s for s, _, _ in out] == [0, 2, 4] and all(np.isfinite([a for _, a, b in out] + [b for *_, b in out]))

@@ -1,6 +1,7 @@
 """The BRAC-SAC backbone as SPEC §7 states it: the plain alpha step, the "kl" dual estimate with its
 output penalty (checked on a 1-D case with a known KL), fresh policy samples, bounded contexts."""
 
+import dataclasses
 import json
 import math
 
@@ -279,6 +280,49 @@ def test_brac_step_logs_divergence_and_alpha_moves_by_the_rule(tmp_path):
     logs = tr.train_step()
     assert {"divergence", "divergence_pi", "alpha"} <= set(logs)
     assert logs["alpha"] == pytest.approx(a0 + logs["divergence_pi"] - 0.05, rel=1e-5)
+
+
+def test_dual_holdout_keeps_trajectories_from_every_loss_and_alpha_follows_their_divergence(tmp_path):
+    """dual_holdout: a random share of each training task's trajectories leaves the training data (the same split
+    for the same seed, another for another seed; together the whole data, in data order), and alpha's step reads D̂
+    on a batch of them: alpha = alpha_0 + D̂_heldout - target, while divergence_pi is still logged."""
+    from tcmrl.data import collect
+    from tcmrl.data.sampler import TaskData
+    from tcmrl.train import Trainer
+
+    data = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d"), progress=False, total_steps=60,
+                   random_steps=60, update_after=60, checkpoint_every=30, keep_from=30, keep_to=60, n_traj=2)
+    cfg = make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, steps=3, alpha_init=50.0,
+                            dual_holdout=0.3)
+    tr = Trainer(cfg, str(tmp_path / "r"))
+    from tcmrl.data import load
+
+    full = TaskData.from_dataset(load(data))
+    assert (full.counts == 4).all() and (tr.data.counts == 3).all() and (tr.heldout.counts == 1).all()
+    per = lambda d: d.packed.reshape(d.n_tasks, d.max_traj, d.horizon, -1)  # noqa: E731 (one row per trajectory)
+    kept, held, whole = per(tr.data), per(tr.heldout), per(full)
+    for k in range(full.n_tasks):
+        both = [*kept[k, :3], *held[k, :1]]
+        match = [[j for j in range(4) if np.array_equal(x, whole[k, j])] for x in both]
+        assert sorted(m[0] for m in match) == [0, 1, 2, 3], k  # disjoint and covering: each a trajectory of k
+        assert [m[0] for m in match[:3]] == sorted(m[0] for m in match[:3])  # kept in data order
+    other = Trainer(make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, steps=3, dual_holdout=0.3,
+                                      seed=5), str(tmp_path / "r5"))
+    assert np.array_equal(Trainer(cfg, str(tmp_path / "r2")).heldout.packed, tr.heldout.packed)
+    assert not np.array_equal(other.heldout.packed, tr.heldout.packed)
+    a0 = tr.ac.alpha.item()
+    logs = tr.train_step()
+    assert {"divergence_heldout", "divergence_pi", "alpha"} <= set(logs)
+    assert logs["divergence_heldout"] != logs["divergence_pi"]
+    assert logs["alpha"] == pytest.approx(a0 + logs["divergence_heldout"] - 0.05, rel=1e-5)
+    for bad, msg in ((dict(dual_holdout=1.0), "must be in \\[0, 1\\)"),
+                     (dict(dual_holdout=0.2, brac=False), "without BRAC")):
+        with pytest.raises(ConfigError, match=f"'dual_holdout'.*{msg}"):
+            make_train_config("cheetah-vel", "tcmrl", preset="tiny", data=data, **bad)
+    one = collect("cheetah-vel", "quick", out_dir=str(tmp_path / "d1"), progress=False, total_steps=60,
+                  random_steps=60, update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=1)
+    with pytest.raises(ConfigError, match="'dual_holdout' = 0.3: .*2 trajectories"):
+        Trainer(dataclasses.replace(cfg, data=one), str(tmp_path / "r1"))
 
 
 def _dual_bias_probe():

@@ -105,6 +105,11 @@ class TrainConfig:
     dual_lr: float = 1e-4
     dual_gp: float = 0.0  # BRAC's gradient penalty on the dual critic (off: SPEC is silent, it doubles D's cost)
     train_dual_without_brac: bool = False  # the public code trains a dead dual critic; we do not
+    # share of each training task's trajectories (drawn by the run's seed) that no loss trains on; > 0: alpha's step
+    # reads D̂ on a batch of them (the step's tasks and contexts, a fresh policy sample) instead of on the actor's
+    # batch, which D has just trained on. D learns the data set's own pairs, so the D̂ that CSRO's alpha follows
+    # stays above the target at a KL near 0 (docs/methods.md, "Why D̂ stays above its target"). 0: CSRO's form
+    dual_holdout: float = 0.0
     # -- TD3+BC (backbone "td3bc", rl/td3bc.py: GENTLE's faithful backbone) ---------------------------
     policy_delay: int = 2  # actor and target updates every this many steps
     td3_noise: float = 0.2  # target policy smoothing noise std
@@ -410,6 +415,11 @@ def check(cfg: TrainConfig) -> None:
     for k in ("tau", "gamma"):
         if not 0 < getattr(cfg, k) <= 1:
             raise ConfigError(f"config field '{k}' must be in (0, 1], got {getattr(cfg, k)}")
+    if not 0 <= cfg.dual_holdout < 1:
+        raise ConfigError(f"config field 'dual_holdout' must be in [0, 1), got {cfg.dual_holdout}")
+    if cfg.dual_holdout > 0 and not (cfg.brac and cfg.backbone == "brac_sac"):
+        raise ConfigError(f"config field 'dual_holdout' = {cfg.dual_holdout}: there is no alpha to drive without "
+                          f"BRAC (brac {cfg.brac}, backbone {cfg.backbone!r})")
 
 
 def read_json_object(path: str, what: str) -> dict:

@@ -176,7 +176,14 @@ class Trainer:
         if self.family.test_tasks != ds.split.get("test_tasks"):
             raise ConfigError(f"{cfg.data}: the dataset's test split differs from family '{cfg.family}' "
                               "with its seed (dataset made by another tcmrl version?)")
-        self.data = TaskData.from_dataset(ds, "train").to(self.device)
+        data, self.heldout = TaskData.from_dataset(ds, "train"), None
+        if cfg.dual_holdout > 0:  # trajectories no loss trains on: alpha's D̂ is read on them (TrainConfig)
+            try:
+                data, held = data.split_trajectories(cfg.dual_holdout, cfg.seed)
+            except ValueError as e:
+                raise ConfigError(f"config field 'dual_holdout' = {cfg.dual_holdout}: {cfg.data}: {e}") from None
+            self.heldout = held.to(self.device)
+        self.data = data.to(self.device)
         if cfg.meta_batch > self.data.n_tasks:
             raise ConfigError(f"config field 'meta_batch' = {cfg.meta_batch} exceeds the "
                               f"{self.data.n_tasks} training tasks")
@@ -295,7 +302,9 @@ class Trainer:
         c_rl, grad_to_q = self.method.rl_context(batch)  # (E7) default: c_task, detached
         extra = [self.data.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng)  # D's own batches
                  for _ in range(self.cfg.dual_iters - 1)] if self.cfg.dual_batches == "fresh" else []
-        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra)
+        heldout = (None if self.heldout is None else  # (no draw at dual_holdout 0: CSRO's form draws as before)
+                   self.heldout.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng))
+        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra, heldout=heldout)
         if rl_loss.requires_grad:  # (backbone "context_only": no RL loss)
             rl_loss.backward()
         # the encoder's gradient from every loss that reaches it (the method's, and the critic's under E7), logged

@@ -54,6 +54,31 @@ class TaskData:
             cols.append(a)
         return cls(ids, counts, tr["lengths"][table].astype(np.int64), np.concatenate(cols, 1), slices, m, h)
 
+    def split_trajectories(self, share: float, seed: int) -> tuple[TaskData, TaskData]:
+        """The same tasks in two parts: ``(kept, held)``, ``held`` a random ``share`` of each task's trajectories
+        (rounded, at least one, at least one kept; drawn from ``seed`` alone), ``kept`` the rest, each in data
+        order. On the CPU (split before ``to``)."""
+        if (self.counts < 2).any():
+            raise ValueError(f"every task needs 2 trajectories to hold some out; task "
+                             f"{int(self.task_ids[np.argmin(self.counts)])} has {int(self.counts.min())}")
+        rng = np.random.default_rng([seed, 0x4E1D])
+        n_held = np.clip(np.round(self.counts * share).astype(np.int64), 1, self.counts - 1)
+        sides = ([], [])
+        for c, h in zip(self.counts, n_held):
+            perm = rng.permutation(c)
+            sides[0].append(np.sort(perm[h:]))
+            sides[1].append(np.sort(perm[:h]))
+        per_traj = self.packed.reshape(self.n_tasks, self.max_traj, self.horizon, -1)
+        parts = []
+        for rows in sides:
+            m = max(len(r) for r in rows)
+            table = np.stack([np.resize(r, m) for r in rows])  # (a task with fewer repeats rows it never samples)
+            k = np.arange(self.n_tasks)[:, None]
+            parts.append(replace(self, counts=np.array([len(r) for r in rows]), lengths=self.lengths[k, table],
+                                 packed=per_traj[k, table].reshape(self.n_tasks * m * self.horizon, -1),
+                                 max_traj=m, device=torch.device("cpu"), _packed_dev=None))
+        return parts[0], parts[1]
+
     @property
     def n_tasks(self) -> int:
         return len(self.task_ids)

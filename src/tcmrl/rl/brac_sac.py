@@ -230,12 +230,14 @@ class BRACSAC:
         return self.ac.act(sc, deterministic=True)
 
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
-               grad_to_q: bool = False, dual_extra=()) -> tuple[torch.Tensor, dict]:
+               grad_to_q: bool = False, dual_extra=(), heldout=None) -> tuple[torch.Tensor, dict]:
         """The SAC losses on the RL batch ``rl`` (B, n, .) with each task's context ``c_task`` (B, z).
 
         The RL losses never train the context, unless ``grad_to_q`` (E7: the method's ``rl_context``): then
         L_Q alone sees it live (CORRO's attention, ANOLE's embedding table), V, pi and D detached.
-        ``dual_extra``: RL batches of the same tasks for D's later steps (``dual_batches = "fresh"``)."""
+        ``dual_extra``: RL batches of the same tasks for D's later steps (``dual_batches = "fresh"``).
+        ``heldout``: a batch of the same tasks from trajectories no loss trains on (``dual_holdout``): D̂ read there,
+        after D's steps, with a fresh policy sample, is what alpha follows (``divergence_heldout``)."""
         cfg, ac = self.cfg, self.ac
         sc, sc2, sc_q, a, r, term = rl_inputs(rl, c_task, grad_to_q)
         extra = [(x[0], x[3]) for x in (rl_inputs(b, c_task) for b in dual_extra)]
@@ -253,12 +255,19 @@ class BRACSAC:
             logs["divergence"] = self._div
         loss, rl_logs = ac.losses(sc, a, r, sc2, term, cfg, cfg.brac, generator, pi_out, sc_q)
         logs.update(rl_logs)
+        if heldout is not None:
+            with torch.no_grad():
+                sc_h, _, _, a_h, _, _ = rl_inputs(heldout, c_task)
+                logs["divergence_heldout"] = ac.dual_estimate(sc_h, a_h, ac.pi(sc_h, generator=generator)[0],
+                                                              cfg.divergence)
         return loss, logs
 
     def after_step(self, logs: dict) -> None:
         cfg = self.cfg
         if cfg.brac:  # alpha rises when the divergence exceeds its target
-            # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂
-            self.ac.adapt_alpha(logs.get("divergence_pi", self._div), cfg, self.opt_alpha)
+            # "kl": D̂ at the actor's own sample, after D's steps (CSRO); "kl-exp": the dual loop's last D̂;
+            # dual_holdout > 0: D̂ on trajectories D never trains on, either form
+            self.ac.adapt_alpha(logs.get("divergence_heldout", logs.get("divergence_pi", self._div)), cfg,
+                                self.opt_alpha)
             logs["alpha"] = self.ac.alpha_used(cfg).detach()
         self.ac.update_targets(cfg.tau)
