@@ -302,9 +302,10 @@ class Trainer:
         c_rl, grad_to_q = self.method.rl_context(batch)  # (E7) default: c_task, detached
         extra = [self.data.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng)  # D's own batches
                  for _ in range(self.cfg.dual_iters - 1)] if self.cfg.dual_batches == "fresh" else []
-        heldout = (None if self.heldout is None else  # (no draw at dual_holdout 0: CSRO's form draws as before)
-                   self.heldout.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng))
-        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra, heldout=heldout)
+        # (dual_holdout 0: no draw and no argument, so CSRO's form draws as before and any backbone fits the call)
+        held = {} if self.heldout is None else {
+            "heldout": self.heldout.sample_transitions(batch.task_rows, self.cfg.rl_batch, self.rng)}
+        rl_loss, rl_logs = self.backbone.losses(batch.rl, c_rl, self.gen, grad_to_q, dual_extra=extra, **held)
         if rl_loss.requires_grad:  # (backbone "context_only": no RL loss)
             rl_loss.backward()
         # the encoder's gradient from every loss that reaches it (the method's, and the critic's under E7), logged

@@ -36,7 +36,7 @@ class ContextOnly:
         return self.ac.act(sc, deterministic=True)
 
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
-               grad_to_q: bool = False, dual_extra=(), heldout=None) -> tuple[torch.Tensor, dict]:
+               grad_to_q: bool = False, dual_extra=()) -> tuple[torch.Tensor, dict]:
         return torch.zeros((), device=c_task.device), {}
 
     def after_step(self, logs: dict) -> None:

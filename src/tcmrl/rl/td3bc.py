@@ -57,7 +57,7 @@ class TD3BC:
         return torch.tanh(self.policy_target(sc).chunk(2, -1)[0])
 
     def losses(self, rl: dict, c_task: torch.Tensor, generator: torch.Generator,
-               grad_to_q: bool = False, dual_extra=(), heldout=None) -> tuple[torch.Tensor, dict]:
+               grad_to_q: bool = False, dual_extra=()) -> tuple[torch.Tensor, dict]:
         cfg, ac = self.cfg, self.ac
         sc, sc2, sc_q, a, r, term = rl_inputs(rl, c_task, grad_to_q)
         with torch.no_grad():
