@@ -47,28 +47,16 @@ def split_estimates(tr: Trainer, batches: int, seed: int = 0) -> dict[str, list[
     task, ``min(meta_batch, tasks)`` tasks); the same draws for the same seed."""
     cfg, out = tr.cfg, {}
     splits = {"train": tr.data, "test": TaskData.from_dataset(tr.dataset, "test").to(tr.device)}
-    own = tr.data
-    try:
-        for name, data in splits.items():
-            tr.data, est = data, []  # context_batch encodes whatever sample() would have drawn from tr.data
-            for b in range(batches):
-                rng, gen = np.random.default_rng([seed, b]), torch.Generator(tr.device).manual_seed(seed * 1000 + b)
-                B = min(cfg.meta_batch, data.n_tasks)
-                rows = rng.choice(data.n_tasks, B, replace=False)
-                rl = data.sample_transitions(rows, cfg.rl_batch, rng)
-                w = data.sample_windows(rows, cfg.n_ctx_traj * tr.concat, cfg.ctx_len or None, rng)
-                T = tr.seq_len * tr.concat
-                ctx = {k: v.reshape(B, cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
-                ctx = tr.method.prepare_context(ctx, rows, rng)
-                ctx["rows"] = rows
-                batch = tr.context_batch(rl, ctx, rng, gen)
-                c_rl, _ = tr.method.rl_context(batch)
-                sc, _, _, a, _, _ = rl_inputs(rl, c_rl)
-                a_pi = tr.ac.pi(sc, generator=gen)[0]
-                est.append(float(tr.ac.dual_estimate(sc, a, a_pi, cfg.divergence)))
-            out[name] = est
-    finally:
-        tr.data = own
+    for name, data in splits.items():
+        est = []
+        for b in range(batches):
+            rng, gen = np.random.default_rng([seed, b]), torch.Generator(tr.device).manual_seed(seed * 1000 + b)
+            rows = rng.choice(data.n_tasks, min(cfg.meta_batch, data.n_tasks), replace=False)
+            rl, ctx = tr.sample_at(rows, data, rng)
+            c_rl, _ = tr.method.rl_context(tr.context_batch(rl, ctx, rng, gen))
+            sc, _, _, a, _, _ = rl_inputs(rl, c_rl)
+            est.append(float(tr.ac.dual_estimate(sc, a, tr.ac.pi(sc, generator=gen)[0], cfg.divergence)))
+        out[name] = est
     return out
 
 
@@ -79,12 +67,7 @@ def task_contexts(tr: Trainer, seed: int) -> torch.Tensor:
     rng, gen = np.random.default_rng([seed, 3]), torch.Generator(tr.device).manual_seed(seed)
     all_rows = np.arange(tr.data.n_tasks)
     for rows in np.array_split(all_rows, int(np.ceil(len(all_rows) / cfg.meta_batch))):
-        w = tr.data.sample_windows(rows, cfg.n_ctx_traj * tr.concat, cfg.ctx_len or None, rng)
-        T = tr.seq_len * tr.concat
-        ctx = {k: v.reshape(len(rows), cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
-        ctx = tr.method.prepare_context(ctx, rows, rng)
-        ctx["rows"] = rows
-        rl = tr.data.sample_transitions(rows, 1, rng)
+        rl, ctx = tr.sample_at(rows, rng=rng)
         out.append(tr.method.rl_context(tr.context_batch(rl, ctx, rng, gen))[0])
     return torch.cat(out)
 

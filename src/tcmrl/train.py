@@ -251,13 +251,18 @@ class Trainer:
 
     # -- one gradient step ------------------------------------------------------------------------
     def sample(self):
-        cfg, B = self.cfg, self.cfg.meta_batch
-        rows = self.rng.choice(self.data.n_tasks, B, replace=False)
-        rl = self.data.sample_transitions(rows, cfg.rl_batch, self.rng)
-        w = self.data.sample_windows(rows, cfg.n_ctx_traj * self.concat, cfg.ctx_len or None, self.rng)
+        rows = self.rng.choice(self.data.n_tasks, self.cfg.meta_batch, replace=False)
+        return self.sample_at(rows)
+
+    def sample_at(self, rows, data: TaskData | None = None, rng: np.random.Generator | None = None):
+        """The RL batch and context windows of task ``rows`` of ``data`` (default: the training data), drawn
+        from ``rng`` (default: the run's)."""
+        cfg, data, rng, B = self.cfg, self.data if data is None else data, self.rng if rng is None else rng, len(rows)
+        rl = data.sample_transitions(rows, cfg.rl_batch, rng)
+        w = data.sample_windows(rows, cfg.n_ctx_traj * self.concat, cfg.ctx_len or None, rng)
         T = self.seq_len * self.concat  # chain `concat` trajectories into one context sequence
         ctx = {k: v.reshape(B, cfg.n_ctx_traj, T, *v.shape[3:]) for k, v in w.items()}
-        ctx = self.method.prepare_context(ctx, rows, self.rng)  # (E5) default: as sampled
+        ctx = self.method.prepare_context(ctx, rows, rng)  # (E5) default: as sampled
         ctx["rows"] = rows
         return rl, ctx
 
