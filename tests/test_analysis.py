@@ -719,6 +719,41 @@ def test_table9_has_a_row_per_dataset_content_and_says_when_one_name_has_two():
             "| 1 |") in rows
 
 
+def test_returns_relative_to_the_data_each_side_learnt_from(tmp_path):
+    """(return − random) / (data − random) per run, ours on each run's own dataset average (run.json), the paper's on
+    its Tables 2 and 9 with our random policy; a run whose data is no better than random has no share."""
+    import csv
+
+    from tcmrl.analysis.report import ReportContext, data_relative_section
+    from tcmrl.paper import table2_returns, table9_dataset_returns
+
+    def run(ret, rnd, avg):
+        summ = {"family": "hopper-rand-params", "profile": "fast", "avg_return": avg}
+        return {"cfg": {"data": "datasets/hopper-rand-params-fast.h5"}, "info": {"data": {"summary": summ}},
+                "res": {"ood": {"return": ret, "random_policy_return": rnd}}}
+
+    tc = [run(141.0, 16.0, 171.0), run(120.0, 18.0, 160.0)]  # two seeds on two contents: each on its own data
+    fo = [run(100.0, 16.0, 171.0), run(90.0, 20.0, 15.0)]  # the second's data is below its random policy
+    main = {("hopper-rand-params", "tcmrl"): tc, ("hopper-rand-params", "focal"): fo}
+    md = "\n".join(data_relative_section(ReportContext([], main, str(tmp_path))))
+    p2 = {(r["split"], r["method"]): r["mean"] for r in table2_returns() if r["family"] == "hopper-rand-params"}
+    p9 = table9_dataset_returns()["hopper-rand-params"]
+    share = [(141.0 - 16.0) / (171.0 - 16.0), (120.0 - 18.0) / (160.0 - 18.0)]
+    paper_tc = (p2[("ood", "TCMRL")] - 17.0) / (p9 - 17.0)  # the cell's mean random policy stands in for the paper's
+    with open(tmp_path / "data_relative.csv") as f:
+        rows = {r["method"]: r for r in csv.DictReader(f)}
+    assert abs(float(rows["tcmrl"]["share_of_data"]) - np.mean(share)) < 1e-9
+    assert abs(float(rows["tcmrl"]["paper_share_of_data"]) - paper_tc) < 1e-9
+    assert abs(float(rows["tcmrl"]["data_avg"]) - 165.5) < 1e-9
+    assert abs(float(rows["focal"]["share_of_data"]) - (100.0 - 16.0) / (171.0 - 16.0)) < 1e-9
+    assert "| hopper-rand-params | tcmrl | 2 | 165.50 | 130.50 " in md and f"| {paper_tc:.2f} |" in md
+    assert "| tcmrl | 1 | 2 |" in md and "| focal | 1 | 1 |" in md  # the IQM rows count the runs with a share
+    alone = {("hopper-rand-params", "focal"): [fo[1]]}
+    assert "n/a (data not above random)" in "\n".join(data_relative_section(ReportContext([], alone, str(tmp_path))))
+    assert data_relative_section(ReportContext([], {("hopper-rand-params", "tcmrl"): [{
+        "cfg": {"data": str(tmp_path / "missing.h5")}, "info": {}, "res": tc[0]["res"]}]}, str(tmp_path))) == []
+
+
 def test_table2_gives_runs_on_other_data_a_row_each(tmp_path):
     """Runs of one method on another dataset content or another part of one file are other experiments: Table 2
     shows each with its own mean (not pooled as seeds), and one content with several seeds stays one row."""

@@ -612,6 +612,60 @@ def aggregate_section(ctx: ReportContext) -> list[str]:
     return md
 
 
+def data_relative_section(ctx: ReportContext) -> list[str]:
+    """Returns relative to the data each side learnt from: our datasets are not the paper's (Table 9), so a return
+    is also read as the share (return − random) / (data − random) of the way from the random policy to the data's
+    average, ours on each run's dataset (run.json's summary), the paper's on its Table 9. The paper reports no
+    random policy; ours stands in on both sides (same tasks, reward and horizon). The table's IQM pools runs over
+    families as the aggregate section does."""
+    paper = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
+    t9 = table9_dataset_returns()
+    rows, md, scores = [], [], defaultdict(list)  # scores: method -> [(family, ours, paper)]
+    for (family, method), rs in sorted(ctx.main.items()):
+        recs = [_data_record(r) for r in rs]
+        have = [(r, rec["avg"]) for r, rec in zip(rs, recs) if rec is not None]
+        if not have:
+            continue
+        rnd = float(np.mean([r["res"]["ood"]["random_policy_return"] for r, _ in have]))
+        ours = [(r["res"]["ood"]["return"] - r["res"]["ood"]["random_policy_return"])
+                / (avg - r["res"]["ood"]["random_policy_return"])
+                for r, avg in have if avg > r["res"]["ood"]["random_policy_return"]]
+        p_ood, p_data = paper.get((paper_family(family), "ood", paper_name(method))), t9.get(paper_family(family))
+        p_frac = (p_ood - rnd) / (p_data - rnd) if p_ood is not None and p_data is not None and p_data > rnd else None
+        data = float(np.mean([avg for _, avg in have]))
+        ood = mean_ci([r["res"]["ood"]["return"] for r, _ in have])
+        cell = fmt(*mean_ci(ours)) if ours else "n/a (data not above random)"
+        blank = lambda x: "" if x is None else x  # noqa: E731
+        rows.append([family, method, len(have), data, ood[0], rnd, np.mean(ours) if ours else "", blank(p_data),
+                     blank(p_ood), blank(p_frac)])
+        md.append(f"| {family} | {method} | {len(have)} | {data:.2f} | {fmt(*ood)} | {rnd:.2f} | {cell} | "
+                  f"{'n/a' if p_data is None else f'{p_data:.2f}'} | {'n/a' if p_ood is None else f'{p_ood:.2f}'} | "
+                  f"{'n/a' if p_frac is None else f'{p_frac:.2f}'} |")
+        if ours and p_frac is not None:
+            scores[method] += [(family, v, p_frac) for v in ours]
+    if not md:
+        return []
+    _write_csv(os.path.join(ctx.out_dir, "data_relative.csv"), ["family", "method", "runs", "data_avg", "ood_mean",
+                                                              "random_ood", "share_of_data", "paper_data_avg",
+                                                              "paper_ood", "paper_share_of_data"], rows)
+    out = ["", "## Returns relative to the data (OOD)", "",
+           "Share of the way from the random policy to the data's average return: (return − random) / (data − "
+           "random); 1 = the data's level. Ours: each run's own dataset (Table 9 below). The paper's: its Table 2 "
+           "on its Table 9, with our random-policy return on both sides (the paper reports none), so that column "
+           "is approximate. Data averages are over all tasks; returns are OOD.", "",
+           "| family | method | runs | data (ours) | OOD (ours) | random policy | share of data (ours) "
+           "| data (paper) | OOD (paper) | share of data (paper) |",
+           "|---|---|---|---|---|---|---|---|---|---|", *md]
+    if scores:
+        out += ["", "| method | families | runs | IQM of share (ours) | mean share, the paper on those families |",
+                "|---|---|---|---|---|"]
+        for m, v in sorted(scores.items()):
+            fams = sorted({f for f, _, _ in v})
+            p_mean = np.mean([next(p for f2, _, p in v if f2 == f) for f in fams])
+            out.append(f"| {m} | {len(fams)} | {len(v)} | {iqm([o for _, o, _ in v]):.3f} | {p_mean:.3f} |")
+    return out
+
+
 def table8_cost_section(ctx: ReportContext) -> list[str]:
     """Table 8: cost per run on this machine."""
     main, md = ctx.main, []
@@ -691,30 +745,40 @@ def _by_data(rs: list[dict]) -> list[tuple[str, list[dict]]]:
     return out
 
 
+def _data_record(r: dict) -> dict | None:
+    """What the report knows of the data a run learnt from: family, profile, average return, fingerprint and the
+    CPU kind it was written on. From the summary training recorded in run.json (no dataset needed), else from the
+    dataset file (a run older than the summary; the run's checkpoint range applied), else None."""
+    d, rec = r["cfg"]["data"], r.get("info", {}).get("data", {})
+    summ = rec.get("summary")
+    if summ:
+        family, profile, avg = summ["family"], summ["profile"], float(summ["avg_return"])
+    elif os.path.exists(d):
+        from tcmrl.data import load
+
+        ds = load(d, verify=False).with_checkpoints(*data_key(r)[1])
+        family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
+    else:
+        return None
+    return dict(family=family, profile=profile, avg=avg, fp=rec.get("fingerprint"),
+                cpu=((summ or {}).get("written_on") or {}).get("capability"))
+
+
 def table9_datasets_section(ctx: ReportContext) -> list[str]:
     """Table 9: the average return of the datasets the runs used, one row per dataset content (run.json's
     fingerprint). One file name with two contents means the runs used two collections of one profile (remade on
     different kinds of CPU, docs/data.md): the table says so, since runs compare only on one content."""
-    from tcmrl.data import load
-
     rows: dict = {}
     for r in ctx.runs:
-        d, rec = r["cfg"]["data"], r["info"].get("data", {})
         key = data_key(r)  # a checkpoint range is other data from the same file
-        ck = key[1]
         if key in rows:
             rows[key]["n"] += 1
             continue
-        summ = rec.get("summary")  # the summary training recorded: no dataset to read
-        if summ:
-            family, profile, avg = summ["family"], summ["profile"], summ["avg_return"]
-        elif os.path.exists(d):  # a run older than the summary
-            ds = load(d, verify=False).with_checkpoints(*ck)
-            family, profile, avg = ds.family, ds.profile, float(ds.returns().mean())
-        else:
+        rec = _data_record(r)
+        if rec is None:
             continue
-        rows[key] = dict(family=family, name=os.path.basename(d), profile=profile + _data_part(ck), avg=avg, n=1,
-                         fp=rec.get("fingerprint"), cpu=((summ or {}).get("written_on") or {}).get("capability"))
+        rows[key] = dict(rec, name=os.path.basename(r["cfg"]["data"]), profile=rec["profile"] + _data_part(key[1]),
+                         n=1)
     names = Counter(name for name, _ in {(v["name"], v["fp"]) for v in rows.values()})  # contents per file name
     t9 = table9_dataset_returns()
     md = ["", "## Table 9: average return of the offline datasets", "", "| family | dataset | ours | paper | runs |",
@@ -760,8 +824,9 @@ def landscape_section(ctx: ReportContext) -> list[str]:
     return _landscape_table(ctx.main, ctx.out_dir)
 
 # The report, top to bottom: each builder returns its markdown lines (and writes its CSV / figures).
-SECTIONS = [table2_returns_section, aggregate_section, method_tables_section, table1_contexts_section,
-            online_contexts_section, table8_cost_section, table9_datasets_section, figures_section, landscape_section]
+SECTIONS = [table2_returns_section, aggregate_section, data_relative_section, method_tables_section,
+            table1_contexts_section, online_contexts_section, table8_cost_section, table9_datasets_section,
+            figures_section, landscape_section]
 
 
 def report(paths: list[str], out_dir: str, tsne: bool = True) -> str:
