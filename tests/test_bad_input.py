@@ -101,6 +101,8 @@ CASES = [  # (argv, a piece of the one-line message)
     (TRAIN + ["--set", "enc_preact_reg=-0.1"], "'enc_preact_reg' must be >= 0"),
     (TRAIN + ["--set", "enc_grad_clip=-10"], "'enc_grad_clip' must be >= 0"),
     (TRAIN + ["--set", "dual_holdout=1.5"], "'dual_holdout' must be in [0, 1)"),
+    (TRAIN + ["--set", "cm_form=cubic"], "'cm_form' must be one of ['squared', 'distance', 'huber']"),
+    (TRAIN + ["--set", "cm_form=huber", "--set", "cm_huber_delta=0"], "'cm_huber_delta' must be > 0"),
     (TRAIN + ["--set", "hidden=1000000"], "networks of width 1000000"),
     (TRAIN + ["--set", "K=100000000", "--set", "hidden=256"], "for the encoder alone"),
     (TRAIN + ["--set", "matmul_precision=fp8"], "'matmul_precision' must be one of"),

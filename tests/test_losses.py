@@ -138,8 +138,13 @@ def test_estimator_losses_match_loop():
 # -- L_Cm (Eq. 5-9) ----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("detach,state_norm", [(True, "l2"), (False, "l2"), (True, "l1"), (False, "l1")])
-def test_characteristic_metric_loss_matches_loop(detach, state_norm):
+@pytest.mark.parametrize("detach,state_norm,form", [(True, "l2", "squared"), (False, "l2", "squared"),
+                                                     (True, "l1", "squared"), (False, "l1", "squared"),
+                                                     (True, "l2", "distance"), (False, "l2", "distance"),
+                                                     (True, "l2", "huber"), (False, "l1", "huber")])
+def test_characteristic_metric_loss_matches_loop(detach, state_norm, form):
+    """Each ``cm_form`` against its formula written per pair: Eq. 9's (d_Cm^2 - d^2)^2, (d_Cm - d)^2, and for
+    "huber" r^2 where |r| <= delta, else 2 delta (|r| - delta / 2), with r = d_Cm^2 - d^2 (both branches taken)."""
     g = torch.Generator().manual_seed(2)
     N, P, n, o, a, z = 6, 7, 4, 3, 2, 5
     r_est, s_est = mlp(o + a + z, 1, 8, 1), mlp(o + a + z, o, 8, 1)
@@ -171,15 +176,29 @@ def test_characteristic_metric_loss_matches_loop(detach, state_norm):
             if detach:
                 dcm = dcm.detach()
             d = torch.sqrt(((ci - cj) ** 2).sum())
-            total = total + (dcm ** 2 - d ** 2) ** 2
+            r = dcm ** 2 - d ** 2
+            if form == "squared":
+                total = total + r ** 2
+            elif form == "distance":
+                total = total + (dcm - d) ** 2
+            else:
+                residuals.append(float(r))
+                total = total + (r ** 2 if abs(r) <= delta else 2 * delta * (abs(r) - delta / 2))
         return total / P
 
     # avoid i == j pairs for the sqrt in the slow loop's gradient
     j = torch.where(i == j, (j + 1) % N, j)
-    v, gv = _grad(lambda cc: characteristic_metric_loss(r_est, s_est, cc, i, j, so, sa, detach, state_norm), c)
+    delta, residuals = 1.0, []
+    if form == "huber":  # delta at the residuals' median, so that half the pairs take each branch
+        slow(c)
+        delta, residuals = float(np.median(np.abs(residuals))), []
+    v, gv = _grad(lambda cc: characteristic_metric_loss(r_est, s_est, cc, i, j, so, sa, detach, state_norm,
+                                                        form=form, huber_delta=delta), c)
     s, gs = _grad(slow, c)
     torch.testing.assert_close(v, s)
     torch.testing.assert_close(gv[0], gs[0])
+    if form == "huber":
+        assert min(map(abs, residuals)) <= delta < max(map(abs, residuals))
 
 
 def test_cm_triples_cover_the_three_cases():

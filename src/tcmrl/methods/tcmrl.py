@@ -8,7 +8,8 @@ Total encoder loss (paper Sec. 4, SPEC §4):
   h'_i of Eq. 2: same task, other data), trained end to end into the encoder.
 * Characteristic metric (Eq. 5-9): for context pairs (c_i, c_j) and an anchor task k,
       d_Cm(c_i, c_j) = mean_t |r̂(s_k, a_k, c_i) - r̂(s_k, a_k, c_j)| + ||ŝ(s_k, a_k, c_i) - ŝ(s_k, a_k, c_j)||_2
-  (the ground truth of Eq. 5-7 cancels), d = ||c_i - c_j||_2 (Eq. 8), L_Cm = mean (d_Cm^2 - d^2)^2 (Eq. 9).
+  (the ground truth of Eq. 5-7 cancels), d = ||c_i - c_j||_2 (Eq. 8), L_Cm = mean (d_Cm^2 - d^2)^2 (Eq. 9;
+  ``cm_form`` selects a bounded-gradient variant).
   Pairs are drawn so that the label cases i=j=k, two equal, all distinct each make up ~1/3.
 * Cyclic interrelation (Eq. 10-15) on per-transition contexts c^t, for every window start t:
       forward   prior mean(c^t .. c^{t+K-2}),   target c^{t+K-1}   (InfoNCE over tasks, score m W c)
@@ -33,6 +34,7 @@ from tcmrl.nets import mlp
 
 CASES = ("all_equal", "two_equal", "all_distinct")
 STATE_NORMS = ("l2", "l1")  # d_Cm's norm of the state estimates' difference (``cm_state_norm``)
+CM_FORMS = ("squared", "distance", "huber")  # the penalty of L_Cm (``cm_form``; Eq. 9 is "squared")
 
 
 # -- L_r, L_s (Eq. 2) ----------------------------------------------------------------------------
@@ -109,8 +111,15 @@ def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_
 
 
 def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True,
-                               state_norm: str = "l2"):
-    """L_Cm = mean over pairs of (d_Cm(c_i, c_j)^2 - ||c_i - c_j||^2)^2 (Eq. 9)."""
+                               state_norm: str = "l2", form: str = "squared", huber_delta: float = 1.0):
+    """L_Cm over context pairs, by ``form``:
+
+    * "squared" (Eq. 9): mean (d_Cm^2 - d^2)^2 with d = ||c_i - c_j||_2. Quartic in the contexts: its gradient
+      grows as residual x d, and one batch of large residuals can saturate tanh units for good (docs/methods.md).
+    * "distance": mean (d_Cm - d)^2, the same isometry on distances; its gradient in c is at most 2|d_Cm - d|.
+    * "huber": Eq. 9's residual r = d_Cm^2 - d^2 through 2·Huber_δ: r^2 where |r| <= δ (Eq. 9 itself), linear
+      beyond, so a pair's gradient in r is at most 2δ.
+    """
     c_i, c_j = c[i], c[j]
     if detach_target:
         with torch.no_grad():
@@ -119,7 +128,12 @@ def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, de
     else:
         d_cm = characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm)
     d2 = (c_i - c_j).pow(2).sum(-1)  # d^2 directly: no sqrt, smooth when c_i = c_j
-    return ((d_cm ** 2 - d2) ** 2).mean()
+    if form == "distance":  # the 1e-12 keeps d's gradient finite (zero) for a pair of one context with itself
+        return ((d_cm - (d2 + 1e-12).sqrt()) ** 2).mean()
+    res = d_cm ** 2 - d2
+    if form == "huber":
+        return 2 * F.huber_loss(res, torch.zeros_like(res), delta=huber_delta)
+    return (res ** 2).mean()
 
 
 # -- L_Cycl (Eq. 10-15) -------------------------------------------------------------------------
@@ -186,6 +200,8 @@ class TCMRLConfig(DistanceMetricConfig):
     cm_anchor: int = 32  # anchor transitions (s_k, a_k) per pair
     cm_grad: bool = False  # let d_Cm carry gradient (default: a target, as in bisimulation learning)
     cm_state_norm: str = "l2"  # d_Cm's state term: "l2" (SPEC §4) or "l1" (Eq. 7 names no norm)
+    cm_form: str = "squared"  # L_Cm's penalty: "squared" (Eq. 9), "distance" or "huber" (bounded gradients)
+    cm_huber_delta: float = 1.0  # "huber": the residual |d_Cm^2 - d^2| beyond which the penalty is linear
 
     def check(self) -> None:
         super().check()
@@ -194,6 +210,10 @@ class TCMRLConfig(DistanceMetricConfig):
         if self.cm_state_norm not in STATE_NORMS:
             raise ConfigError(f"config field 'cm_state_norm' must be one of {sorted(STATE_NORMS)}, "
                               f"got {self.cm_state_norm!r}")
+        if self.cm_form not in CM_FORMS:
+            raise ConfigError(f"config field 'cm_form' must be one of {list(CM_FORMS)}, got {self.cm_form!r}")
+        if not self.cm_huber_delta > 0:
+            raise ConfigError(f"config field 'cm_huber_delta' must be > 0, got {self.cm_huber_delta}")
 
 
 def _paper_ablations():
@@ -268,7 +288,8 @@ class TCMRL(ContextMethod):
             kt, it, jt = (torch.as_tensor(x, device=c.device) for x in (k, i, j))
             l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, it, jt,
                                               batch.rl["obs"][kt, :n], batch.rl["act"][kt, :n],
-                                              detach_target=not cfg.cm_grad, state_norm=cfg.cm_state_norm)
+                                              detach_target=not cfg.cm_grad, state_norm=cfg.cm_state_norm,
+                                              form=cfg.cm_form, huber_delta=cfg.cm_huber_delta)
             total = total + cfg.w_cm * l_cm
             logs["L_Cm"] = l_cm.detach()
             freq = np.bincount(case, minlength=3) / len(case)
