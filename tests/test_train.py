@@ -72,6 +72,17 @@ def test_tcmrl_logs_label_case_frequencies(data_file, tmp_path):
     assert {"L_r", "L_s", "L_Cm", "L_For", "L_Back", "L_Inv", "L_Dm"} <= set(logs)
 
 
+def test_bounded_cm_forms_log_eq9_beside_their_own_loss(data_file, tmp_path):
+    """A run with a bounded ``cm_form`` also logs Eq. 9's L_Cm (``L_Cm_eq9``): on the first step (same seed, weights
+    and draws) it is the default run's L_Cm; Huber with a delta above every residual is Eq. 9 itself."""
+    base = Trainer(_cfg(data_file, meta_batch=6), str(tmp_path / "sq")).train_step()
+    hub = Trainer(_cfg(data_file, meta_batch=6, cm_form="huber", cm_huber_delta=1e6), str(tmp_path / "h")).train_step()
+    dist = Trainer(_cfg(data_file, meta_batch=6, cm_form="distance"), str(tmp_path / "d")).train_step()
+    assert "L_Cm_eq9" not in base and base["L_Cm"] > 0
+    assert hub["L_Cm_eq9"] == base["L_Cm"] == dist["L_Cm_eq9"]
+    assert hub["L_Cm"] == pytest.approx(base["L_Cm"], rel=1e-5) and dist["L_Cm"] != pytest.approx(base["L_Cm"])
+
+
 def test_ablation_switches_remove_losses(data_file, tmp_path):
     from tcmrl.methods import get_method
 

@@ -112,14 +112,14 @@ def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_
 
 def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True,
                                state_norm: str = "l2", form: str = "squared", huber_delta: float = 1.0):
-    """L_Cm over context pairs, by ``form``:
+    """L_Cm over context pairs (Eq. 9 or a bounded form: ``cm_penalty``)."""
+    return cm_penalty(*cm_distances(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target, state_norm),
+                      form, huber_delta)
 
-    * "squared" (Eq. 9): mean (d_Cm^2 - d^2)^2 with d = ||c_i - c_j||_2. Quartic in the contexts: its gradient
-      grows as residual x d, and one batch of large residuals can saturate tanh units for good (docs/methods.md).
-    * "distance": mean (d_Cm - d)^2, the same isometry on distances; its gradient in c is at most 2|d_Cm - d|.
-    * "huber": Eq. 9's residual r = d_Cm^2 - d^2 through 2·Huber_δ: r^2 where |r| <= δ (Eq. 9 itself), linear
-      beyond, so a pair's gradient in r is at most 2δ.
-    """
+
+def cm_distances(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True, state_norm: str = "l2"):
+    """(d_Cm, d^2) for each pair: the characteristic metric (a target unless ``detach_target`` is False) and the
+    squared context distance ||c_i - c_j||^2 (no sqrt: smooth when c_i = c_j)."""
     c_i, c_j = c[i], c[j]
     if detach_target:
         with torch.no_grad():
@@ -127,7 +127,18 @@ def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, de
                                          state_norm)
     else:
         d_cm = characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm)
-    d2 = (c_i - c_j).pow(2).sum(-1)  # d^2 directly: no sqrt, smooth when c_i = c_j
+    return d_cm, (c_i - c_j).pow(2).sum(-1)
+
+
+def cm_penalty(d_cm, d2, form: str = "squared", huber_delta: float = 1.0):
+    """L_Cm from the pairs' (d_Cm, d^2), by ``form``:
+
+    * "squared" (Eq. 9): mean (d_Cm^2 - d^2)^2 with d = ||c_i - c_j||_2. Quartic in the contexts: its gradient
+      grows as residual x d, and one batch of large residuals can saturate tanh units for good (docs/methods.md).
+    * "distance": mean (d_Cm - d)^2, the same isometry on distances; its gradient in c is at most 2|d_Cm - d|.
+    * "huber": Eq. 9's residual r = d_Cm^2 - d^2 through 2·Huber_δ: r^2 where |r| <= δ (Eq. 9 itself), linear
+      beyond, so a pair's gradient in r is at most 2δ.
+    """
     if form == "distance":  # the 1e-12 keeps d's gradient finite (zero) for a pair of one context with itself
         return ((d_cm - (d2 + 1e-12).sqrt()) ** 2).mean()
     res = d_cm ** 2 - d2
@@ -286,12 +297,13 @@ class TCMRL(ContextMethod):
             i, j, k, case = draw_cm_triples(B, J, cfg.cm_pairs or B * J, batch.rng)
             n = min(cfg.cm_anchor, batch.rl["obs"].shape[1])
             kt, it, jt = (torch.as_tensor(x, device=c.device) for x in (k, i, j))
-            l_cm = characteristic_metric_loss(self.r_est, self.s_est, c, it, jt,
-                                              batch.rl["obs"][kt, :n], batch.rl["act"][kt, :n],
-                                              detach_target=not cfg.cm_grad, state_norm=cfg.cm_state_norm,
-                                              form=cfg.cm_form, huber_delta=cfg.cm_huber_delta)
+            d_cm, d2 = cm_distances(self.r_est, self.s_est, c, it, jt, batch.rl["obs"][kt, :n],
+                                    batch.rl["act"][kt, :n], not cfg.cm_grad, cfg.cm_state_norm)
+            l_cm = cm_penalty(d_cm, d2, cfg.cm_form, cfg.cm_huber_delta)
             total = total + cfg.w_cm * l_cm
             logs["L_Cm"] = l_cm.detach()
+            if cfg.cm_form != "squared":  # Eq. 9's value as well, to read a bounded run beside the others
+                logs["L_Cm_eq9"] = ((d_cm ** 2 - d2) ** 2).mean().detach()
             freq = np.bincount(case, minlength=3) / len(case)
             logs.update({f"cm_case_{name}": float(f) for name, f in zip(CASES, freq)})
         if cfg.w_cycl and (cfg.use_for or cfg.use_back or cfg.use_inv):
