@@ -1084,3 +1084,28 @@ def test_dual_heldout_refit_trains_a_fresh_critic_and_leaves_the_run_as_it_is(ti
     assert out == list(mod.refit(tr, 4, 0.25, 2, seed=0, batches=2))  # the same draws, the same readings
     assert out[0][1:] != out[-1][1:]  # the fresh critic trained
     assert all(torch.equal(before[k], v) for k, v in tr.ac.dual.state_dict().items())
+
+
+def test_window_table_summarises_each_window_of_a_runs_metrics(tmp_path):
+    """scripts/window_table.py: per window of steps the largest Eq. 9 L_Cm (``L_Cm_eq9`` where logged), the rows
+    above the burst level, saturated units (largest, last), the last inter-task distance and the gradient norm;
+    a directory without metrics is one line, exit 2."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    rows = [dict(step=100 * k, L_Cm=0.1 * k, L_Cm_eq9=float(k), ctx_saturated_dims=float(k % 3),
+                 ctx_dist_inter=1.0 + k, enc_grad_norm=2.0 * k) for k in range(1, 21)]
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "metrics.jsonl").write_text("\n".join(map(json.dumps, rows)) + "\n")
+    p = subprocess.run([sys.executable, os.path.join(root, "scripts", "window_table.py"), str(tmp_path / "run"),
+                        "--every", "1000", "--burst", "7.5"], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    table = [ln for ln in p.stdout.splitlines() if ln.startswith("| 1")]
+    # steps 100..1000: eq9 1..10 (8, 9, 10 above 7.5), saturated k % 3 (max 2, last 10 % 3 = 1), inter 11, grad 2k
+    assert table == ["| 1-1,000 | 10.00 | 3 | 2.00 / 1.00 | 11.000 | 11.0 / 20.0 |",
+                     "| 1,001-2,000 | 20.00 | 10 | 2.00 / 2.00 | 21.000 | 31.0 / 40.0 |"]
+    assert "(L_Cm_eq9)" in p.stdout
+    bad = subprocess.run([sys.executable, os.path.join(root, "scripts", "window_table.py"), str(tmp_path)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "metrics.jsonl" in bad.stderr
