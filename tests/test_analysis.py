@@ -750,6 +750,10 @@ def test_returns_relative_to_the_data_each_side_learnt_from(tmp_path):
     assert "| tcmrl | 1 | 2 |" in md and "| focal | 1 | 1 |" in md  # the IQM rows count the runs with a share
     alone = {("hopper-rand-params", "focal"): [fo[1]]}
     assert "n/a (data not above random)" in "\n".join(data_relative_section(ReportContext([], alone, str(tmp_path))))
+    from tcmrl.config import make_train_config
+
+    no_number = dict(run(-8.0, -20.0, -10.0), config=make_train_config("point-robot-wind", "anole"))  # a share if asked
+    assert data_relative_section(ReportContext([], {("point-robot-wind", "anole"): [no_number]}, str(tmp_path))) == []
     assert data_relative_section(ReportContext([], {("hopper-rand-params", "tcmrl"): [{
         "cfg": {"data": str(tmp_path / "missing.h5")}, "info": {}, "res": tc[0]["res"]}]}, str(tmp_path))) == []
 

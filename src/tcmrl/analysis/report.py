@@ -622,6 +622,8 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
     t9 = table9_dataset_returns()
     rows, md, scores = [], [], defaultdict(list)  # scores: method -> [(family, ours, paper)]
     for (family, method), rs in sorted(ctx.main.items()):
+        if get_method(method).no_result_families.get(family):  # Table 2 says why it has no number: none here either
+            continue
         recs = [_data_record(r) for r in rs]
         have = [(r, rec["avg"]) for r, rec in zip(rs, recs) if rec is not None]
         if not have:
