@@ -620,7 +620,8 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
     families as the aggregate section does."""
     paper = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
     t9 = table9_dataset_returns()
-    rows, md, scores = [], [], defaultdict(list)  # scores: method -> [(family, ours, paper)]
+    rows, md = [], []
+    scores, paper_share = defaultdict(list), defaultdict(dict)  # method -> its runs' shares; -> family -> paper's
     for (family, method), rs in sorted(ctx.main.items()):
         if get_method(method).no_result_families.get(family):  # Table 2 says why it has no number: none here either
             continue
@@ -629,9 +630,8 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
         if not have:
             continue
         rnd = float(np.mean([r["res"]["ood"]["random_policy_return"] for r, _ in have]))
-        ours = [(r["res"]["ood"]["return"] - r["res"]["ood"]["random_policy_return"])
-                / (avg - r["res"]["ood"]["random_policy_return"])
-                for r, avg in have if avg > r["res"]["ood"]["random_policy_return"]]
+        ours = [(o["return"] - o["random_policy_return"]) / (avg - o["random_policy_return"])
+                for o, avg in ((r["res"]["ood"], avg) for r, avg in have) if avg > o["random_policy_return"]]
         p_ood, p_data = paper.get((paper_family(family), "ood", paper_name(method))), t9.get(paper_family(family))
         p_frac = (p_ood - rnd) / (p_data - rnd) if p_ood is not None and p_data is not None and p_data > rnd else None
         data = float(np.mean([avg for _, avg in have]))
@@ -644,7 +644,8 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
                   f"{'n/a' if p_data is None else f'{p_data:.2f}'} | {'n/a' if p_ood is None else f'{p_ood:.2f}'} | "
                   f"{'n/a' if p_frac is None else f'{p_frac:.2f}'} |")
         if ours and p_frac is not None:
-            scores[method] += [(family, v, p_frac) for v in ours]
+            scores[method] += ours
+            paper_share[method][family] = p_frac
     if not md:
         return []
     _write_csv(os.path.join(ctx.out_dir, "data_relative.csv"), ["family", "method", "runs", "data_avg", "ood_mean",
@@ -662,9 +663,8 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
         out += ["", "| method | families | runs | IQM of share (ours) | mean share, the paper on those families |",
                 "|---|---|---|---|---|"]
         for m, v in sorted(scores.items()):
-            fams = sorted({f for f, _, _ in v})
-            p_mean = np.mean([next(p for f2, _, p in v if f2 == f) for f in fams])
-            out.append(f"| {m} | {len(fams)} | {len(v)} | {iqm([o for _, o, _ in v]):.3f} | {p_mean:.3f} |")
+            out.append(f"| {m} | {len(paper_share[m])} | {len(v)} | {iqm(v):.3f} | "
+                       f"{np.mean(list(paper_share[m].values())):.3f} |")
     return out
 
 
