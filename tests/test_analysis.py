@@ -10,6 +10,7 @@ import torch
 
 from tcmrl.analysis.contexts import context_metrics, online_context_identification, plot_tsne
 from tcmrl.analysis.report import mean_ci
+from tcmrl.errors import ConfigError
 from tcmrl.methods import get_method
 
 
@@ -325,6 +326,62 @@ def test_sweep_resumes_an_interrupted_trial_with_its_saved_config(tiny_sweep, tm
     assert run_trial(t) == run
     res = json.load(open(os.path.join(run, "eval", "results.json")))
     assert res["step"] == 8 and json.load(open(os.path.join(run, "config.json")))["lr"] == 5e-4
+
+
+def test_start_from_trains_another_roots_runs_on_and_leaves_them_as_they_were(tiny_sweep, tmp_path):
+    """Grid field ``start_from``: a trial with no checkpoint begins from the same trial's checkpoint under that
+    root, so a finished 8-step run trained on to 16 under a new ``out`` ends bit for bit as one 16-step run, and
+    the source (checkpoint, meta-test) is untouched; ``--plan`` counts from the source's step; a source without a
+    checkpoint, or the grid's own out, is refused."""
+    import hashlib
+
+    from tcmrl.agent import read_checkpoint
+    from tcmrl.sweep import load_grid, plan, run_trial, trials
+
+    out, runs = tiny_sweep
+    data = json.load(open(os.path.join(runs[0], "config.json")))["data"]
+    over = {"meta_batch": 4, "rl_batch": 32, "hidden": 16, "n_hidden": 1, "latent": 4, "eval_every": 0}
+
+    def grid(root, steps, **extra):
+        path = tmp_path / f"{os.path.basename(root)}-{steps}.json"
+        path.write_text(json.dumps({"out": str(tmp_path / root), "families": ["point-robot"], "methods": ["tcmrl"],
+                                    "seeds": [0], "steps": steps, "data": {"point-robot": data},
+                                    "overrides": over, **extra}))
+        return load_grid(str(path))
+
+    short = trials(grid("short", 8))[0]
+    run_trial(short)
+    src = short["run"]
+    digest = lambda p: hashlib.sha256(open(p, "rb").read()).hexdigest()  # noqa: E731
+    before = {n: digest(os.path.join(src, n)) for n in ("checkpoint.pt", "eval/results.json", "metrics.jsonl")}
+    longer = grid("long", 16, start_from=str(tmp_path / "short"))
+    (row,) = plan([longer])
+    assert (row["state"], row["step"], row["note"]) == ("partial", 8, f"starts from {src}")
+    (t,) = trials(longer)
+    assert run_trial(t) == t["run"] and json.load(open(os.path.join(t["run"], "eval", "results.json")))["step"] == 16
+    assert {n: digest(os.path.join(src, n)) for n in before} == before  # the 8-step run and its meta-test stay
+    mine, theirs = (open(os.path.join(r, "metrics.jsonl")).readlines() for r in (t["run"], src))
+    logged = [json.loads(line)["step"] for line in mine]
+    assert mine[:len(theirs)] == theirs and logged == sorted(set(logged)) and logged[-1] == 16  # one log, continued
+    assert len(json.load(open(os.path.join(t["run"], "run.json")))["starts"]) == 2  # the source's start, then ours
+    (direct,) = trials(grid("direct", 16))
+    run_trial(direct)
+    a, b = read_checkpoint(t["run"]), read_checkpoint(direct["run"])
+    assert a["step"] == b["step"] == 16
+    for k, v in b["ac"].items():
+        assert torch.equal(a["ac"][k], v), k
+    assert run_trial(t) == t["run"]  # done: nothing copied over it again
+    (lonely,) = trials(grid("lonely", 16, start_from=str(tmp_path / "nowhere")))  # a root that a queue fills later
+    assert plan([grid("lonely", 16, start_from=str(tmp_path / "nowhere"))])[0]["note"].startswith(
+        f"start_from: {lonely['start_from']} has no checkpoint; estimate timed on")
+    with pytest.raises(ConfigError, match="no checkpoint.pt to start"):
+        run_trial(lonely)
+    assert not os.path.exists(lonely["run"])
+    with pytest.raises(ConfigError, match="grid field 'start_from' must be a directory path"):
+        grid("typo", 16, start_from=["short"])
+    (tmp_path / "self").mkdir()
+    with pytest.raises(ConfigError, match="grid field 'start_from' is the grid's own 'out'"):
+        grid("self", 16, start_from=str(tmp_path / "self"))
 
 
 def test_sweep_plan_lists_each_trial_state_without_writing(tiny_sweep, tmp_path, capsys):

@@ -39,7 +39,7 @@ def ctx(tmp_path_factory):
                                                   "methods": ["tcmrl"], "seeds": [0], "axes": {"K": [16, 2.5]}}))
     for name, fields in (("grid-variant", {"methods": ["focal", "tcmrl"], "variants": ["ful"]}),
                          ("grid-family", {"families": ["cheetah"]}), ("grid-seed", {"seeds": [0, "1"]}),
-                         ("grid-steps", {"steps": -5})):
+                         ("grid-steps", {"steps": -5}), ("grid-start", {"start_from": 5})):
         (d / f"{name}.json").write_text(json.dumps({"out": str(d / "g"), "families": ["point-robot"],
                                                     "methods": ["tcmrl"], "seeds": [0], **fields}))
     (d / "junk.h5").write_bytes(os.urandom(4096))
@@ -144,6 +144,7 @@ CASES = [  # (argv, a piece of the one-line message)
     (["sweep", "{d}/grid-family.json"], "'families': unknown family 'cheetah' (choose from point-robot"),
     (["sweep", "{d}/grid-seed.json"], "'seeds' must be a list of integers"),
     (["sweep", "{d}/grid-steps.json"], "grid field 'steps' must be an integer >= 1, got -5"),
+    (["sweep", "--plan", "{d}/grid-start.json"], "grid field 'start_from' must be a directory path"),
     (TRAIN + ["--set", "torch_threads=-1"], "'torch_threads' must be >= 0"),
     (TRAIN + ["--set", "eval_every=-5"], "'eval_every' must be >= 0"),
     (TRAIN + ["--set", "explore_steps=-7"], "'explore_steps' must be >= -1"),

@@ -6,14 +6,17 @@ Grid file (JSON)::
      "variants": ["full"], "seeds": [0, 1, 2], "steps": 10000,
      "data": {"point-robot": "datasets/point-robot-paper.h5"},   # or collect on demand:
      "collect_profile": "quick", "overrides": {"meta_batch": 16},
-     "axes": {"K": [8, 16, 32]}}                                   # any config field as a grid axis
+     "axes": {"K": [8, 16, 32]},                                   # any config field as a grid axis
+     "start_from": "runs/short"}        # optional: train the trials of another root on, leaving those as they are
 
 Each trial is ``OUT/<family>/<method>-<variant>[-<field><value>...]/seed<k>`` (one ``-field value`` per
 axis): finished trials (evaluated at the requested steps) are skipped, interrupted ones resume from their
-checkpoint with the config they started with. A trial directory whose saved config disagrees with a
-field the grid sets (an override or an axis) is not reused: that trial fails, naming the field. One
-failing trial does not stop the others: each failure is written to ``<trial>/error.log`` and listed
-at the end (``tcmrl sweep`` then exits with status 1). While it runs, a status of every trial (done /
+checkpoint with the config they started with. With ``start_from`` a trial that has no checkpoint yet begins
+from the same trial's last checkpoint under that root (its files copied, its meta-test not): a finished 10k run
+is trained on to 40k under a new ``out`` while its 10k result stays where it is. A trial directory whose saved
+config disagrees with a field the grid sets (an override or an axis) is not reused: that trial fails, naming
+the field. One failing trial does not stop the others: each failure is written to ``<trial>/error.log`` and
+listed at the end (``tcmrl sweep`` then exits with status 1). While it runs, a status of every trial (done /
 running / queued / failed, its step and last metric) is shown: a live table on a terminal, a plain line
 every ``status_every`` seconds elsewhere (``SweepMonitor``). Backends: ``local`` (a process pool sized to
 the cores, one torch thread per worker) and ``ray`` (Ray tasks, one CPU per trial; the same
@@ -35,7 +38,7 @@ from tcmrl.errors import ConfigError
 from tcmrl.files import die_with_parent
 
 GRID_KEYS = {"out", "families", "methods", "variants", "seeds", "steps", "data", "collect_profile", "overrides",
-             "workers", "axes"}
+             "workers", "axes", "start_from"}
 RESERVED = ("family", "method", "variant", "seed", "data", "steps", "preset")  # set by the grid's own fields
 
 
@@ -62,6 +65,12 @@ def load_grid(path: str) -> dict:
             raise ConfigError(f"{path}: grid field '{k}' must be a non-empty list")
     if not isinstance(grid["out"], str) or not grid["out"]:
         raise ConfigError(f"{path}: grid field 'out' must be a directory path")
+    start = grid.get("start_from")
+    if start is not None and not (isinstance(start, str) and start):
+        raise ConfigError(f"{path}: grid field 'start_from' must be a directory path")
+    if start is not None and os.path.abspath(start) == os.path.abspath(grid["out"]):
+        raise ConfigError(f"{path}: grid field 'start_from' is the grid's own 'out' ({start}): a run resumes "
+                          "there already; name the root of the runs to train on")
     grid.setdefault("data", {})
     from tcmrl.config import FAMILY_DEFAULTS, TrainConfig, split_fields
     from tcmrl.methods import get_method
@@ -107,7 +116,9 @@ def trials(grid: dict) -> list[dict]:
             axis_values = dict(zip(names, point))
             name = f"{method}-{variant}" + "".join(f"-{k}{v}" for k, v in axis_values.items())
             run = os.path.join(grid["out"], family, name, f"seed{seed}")
+            start = grid.get("start_from")
             out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
+                        "start_from": os.path.join(start, family, name, f"seed{seed}") if start else None,
                         "steps": grid.get("steps"), "data": grid["data"].get(family),
                         "collect_profile": grid.get("collect_profile", "quick"),
                         "overrides": {**grid["overrides"], **axis_values},
@@ -125,9 +136,46 @@ def run_trial(t: dict, threads: int = 1) -> str:
 
     data = t["data"] or collect(t["family"], t["collect_profile"], out_dir=t["data_dir"], progress=False)
     cfg = _trial_config(t, data=data, **({"steps": t["steps"]} if t["steps"] else {}))
+    if t.get("start_from"):
+        start_from(t["start_from"], t["run"])
     _check_saved_config(t["run"], cfg, t["overrides"])
     train_and_evaluate(cfg, t["run"], offline=True)  # the offline-context protocol too: one more rollout per task
     return t["run"]
+
+
+# what a resume reads; the source's meta-test (eval/), summary, error log and lock stay behind
+_NOT_CARRIED = ("eval", "train_summary.json", "error.log")
+
+
+def start_from(src: str, run: str) -> bool:
+    """Give ``run`` the training state of ``src`` (grid field ``start_from``) if ``run`` has no checkpoint yet:
+    ``src``'s checkpoint and the files its resume reads (config, metrics, split, kept checkpoints) are copied,
+    the checkpoint last, so that an interrupted copy is simply copied again. ``src`` is only read. Returns
+    whether it copied. The resume that follows checks the copied config against the grid's fields."""
+    import shutil
+
+    from tcmrl.files import RunLock
+
+    if os.path.exists(os.path.join(run, "checkpoint.pt")):
+        return False
+    if not os.path.exists(os.path.join(src, "checkpoint.pt")):
+        raise ConfigError(f"{src}: no checkpoint.pt to start {run} from (grid field 'start_from'; a "
+                          "finished run keeps it in runs/, and in evidence/inflight/ with KEEP_FINISHED=1)")
+    if RunLock.held(src):
+        raise ConfigError(f"{src}: still training (its run lock is held); start {run} from it once it has finished")
+    os.makedirs(run, exist_ok=True)
+    names = sorted(n for n in os.listdir(src) if n not in _NOT_CARRIED and not n.startswith("."))
+    for name in [n for n in names if n != "checkpoint.pt"] + ["checkpoint.pt"]:
+        a, b = os.path.join(src, name), os.path.join(run, name)
+        tmp = b + ".start-from-tmp"
+        if os.path.isdir(a):
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(a, tmp)
+            shutil.rmtree(b, ignore_errors=True)
+        else:
+            shutil.copy2(a, tmp)
+        os.replace(tmp, b)
+    return True
 
 
 def _checkpoint_summary(run: str) -> dict | None:
@@ -270,6 +318,9 @@ def trial_state(t: dict) -> dict:
     if evaluated_at(run) >= steps:
         return {**out, "state": "done", "step": steps, "hours_left": 0.0}
     ck = _checkpoint_summary(run)
+    if ck is None and t.get("start_from"):  # a trial to be started from another root's checkpoint
+        ck = _checkpoint_summary(t["start_from"])
+        out["note"] = f"starts from {t['start_from']}" if ck else f"start_from: {t['start_from']} has no checkpoint"
     if ck and "error" in ck:
         return {**out, "state": "failed", "note": f"checkpoint unreadable: {ck['error']}"}
     own = (ck["train_time"] / ck["step"], "own") if ck and ck["step"] else None
