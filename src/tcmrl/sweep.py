@@ -105,7 +105,7 @@ def trials(grid: dict) -> list[dict]:
     from tcmrl.methods import get_method
 
     out = []
-    axes = grid.get("axes", {})
+    axes, start = grid.get("axes", {}), grid.get("start_from")
     for family, method, variant in itertools.product(grid["families"], grid["methods"], grid["variants"]):
         cls = get_method(method)
         if variant not in cls.variants:
@@ -116,7 +116,6 @@ def trials(grid: dict) -> list[dict]:
             axis_values = dict(zip(names, point))
             name = f"{method}-{variant}" + "".join(f"-{k}{v}" for k, v in axis_values.items())
             run = os.path.join(grid["out"], family, name, f"seed{seed}")
-            start = grid.get("start_from")
             out.append({"family": family, "method": method, "variant": variant, "seed": seed, "run": run,
                         "start_from": os.path.join(start, family, name, f"seed{seed}") if start else None,
                         "steps": grid.get("steps"), "data": grid["data"].get(family),
@@ -154,27 +153,29 @@ def start_from(src: str, run: str) -> bool:
     whether it copied. The resume that follows checks the copied config against the grid's fields."""
     import shutil
 
-    from tcmrl.files import RunLock
+    from tcmrl.agent import CHECKPOINT
+    from tcmrl.files import RunLock, atomic_path
 
-    if os.path.exists(os.path.join(run, "checkpoint.pt")):
+    if os.path.exists(os.path.join(run, CHECKPOINT)):
         return False
-    if not os.path.exists(os.path.join(src, "checkpoint.pt")):
-        raise ConfigError(f"{src}: no checkpoint.pt to start {run} from (grid field 'start_from'; a "
+    if not os.path.exists(os.path.join(src, CHECKPOINT)):
+        raise ConfigError(f"{src}: no {CHECKPOINT} to start {run} from (grid field 'start_from'; a "
                           "finished run keeps it in runs/, and in evidence/inflight/ with KEEP_FINISHED=1)")
     if RunLock.held(src):
         raise ConfigError(f"{src}: still training (its run lock is held); start {run} from it once it has finished")
     os.makedirs(run, exist_ok=True)
     names = sorted(n for n in os.listdir(src) if n not in _NOT_CARRIED and not n.startswith("."))
-    for name in [n for n in names if n != "checkpoint.pt"] + ["checkpoint.pt"]:
+    for name in [n for n in names if n != CHECKPOINT] + [CHECKPOINT]:
         a, b = os.path.join(src, name), os.path.join(run, name)
-        tmp = b + ".start-from-tmp"
-        if os.path.isdir(a):
+        if os.path.isdir(a):  # kept checkpoints: a folder, replaced whole
+            tmp = b + ".start-from-tmp"
             shutil.rmtree(tmp, ignore_errors=True)
             shutil.copytree(a, tmp)
             shutil.rmtree(b, ignore_errors=True)
+            os.replace(tmp, b)
         else:
-            shutil.copy2(a, tmp)
-        os.replace(tmp, b)
+            with atomic_path(b) as tmp:
+                shutil.copy2(a, tmp)
     return True
 
 
