@@ -1170,3 +1170,67 @@ def test_window_table_summarises_each_window_of_a_runs_metrics(tmp_path):
     bad = subprocess.run([sys.executable, os.path.join(root, "scripts", "window_table.py"), str(tmp_path)],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "metrics.jsonl" in bad.stderr
+
+
+def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, tmp_path):
+    """scripts/evidence_status.py: a trial is done where it was meta-tested at its steps, here or archived
+    (scripts/archive_runs.sh), with the numbers of its results.json and run.json; a longer grid over the same runs
+    finds them partial, here or committed (scripts/keep_inflight.sh); a start_from trial starts from its source's
+    step; the queue's cpu: tags and data: jobs are read as the lanes read them; a bad queue is one line, exit 2."""
+    import importlib.util
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.join(root, "scripts", "evidence_status.py")
+    spec = importlib.util.spec_from_file_location("evidence_status", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, runs = tiny_sweep
+    grid = json.loads((out / "grid.json").read_text())
+
+    def status(name, evidence, **changes):
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps({**grid, **changes}))
+        return {os.path.relpath(r["run"], changes.get("out", grid["out"])): r
+                for r in (mod.trial_row(t, "AVX2", str(evidence)) for t in mod.trials(mod.load_grid(str(p))))}
+
+    evidence = tmp_path / "evidence"
+    here = status("same", evidence)
+    assert len(here) == 4 and all(r["state"] == "done" and r["where"] == "here" for r in here.values())
+    for r in runs:
+        res = json.load(open(os.path.join(r, "eval", "results.json")))
+        avg = json.load(open(os.path.join(r, "run.json")))["data"]["summary"]["avg_return"]
+        got = here[os.path.relpath(r, grid["out"])]["result"]
+        rnd = res["ood"]["random_policy_return"]
+        assert got["ood"] == res["ood"]["return"] and got["id"] == res["id"]["return"] and got["random"] == rnd
+        assert got["data"] == pytest.approx(avg)
+        assert got["share"] == (pytest.approx((res["ood"]["return"] - rnd) / (avg - rnd)) if avg > rnd else None)
+    subprocess.run(["bash", os.path.join(root, "scripts", "archive_runs.sh"), grid["out"], str(evidence)],
+                   check=True, capture_output=True)
+    gone = str(tmp_path / "elsewhere" / "runs")  # another machine: nothing here, the archive has it
+    away = status("away", evidence, out=gone)
+    assert all(r["state"] == "done" and r["where"] == "archived" for r in away.values())
+    assert [r["result"] for r in away.values()] == [r["result"] for r in here.values()]
+    longer = status("longer", evidence, steps=12)
+    assert all((r["state"], r["step"], r["where"]) == ("partial", 6, "here") for r in longer.values())
+    subprocess.run(["bash", os.path.join(root, "scripts", "keep_inflight.sh"), grid["out"], str(evidence)],
+                   check=True, capture_output=True, env={**os.environ, "KEEP_FINISHED": "1"})
+    assert all(r["where"] == "committed" for r in status("kept", evidence, steps=12).values())
+    assert all((r["state"], r["step"]) == ("partial", 6) for r in status("kept", evidence, steps=12, out=gone).values())
+    started = status("from", evidence, steps=12, out=str(tmp_path / "v2x"), start_from=grid["out"])
+    assert all((r["state"], r["step"]) == ("starts from", 6) for r in started.values())
+    assert all(r["state"] == "not started" for r in status("new", evidence, steps=12, seeds=[5]).values())
+    lines = mod.format_rows(list(longer.values()))
+    assert len(lines) == 6 and "| AVX2 | partial 6/12 here |" in lines[2]
+    from tcmrl.paper import table2_returns, table3_ablations
+
+    t2 = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
+    assert mod.paper_ood("point-robot", "focal", "full") == t2[("point-robot", "ood", "FOCAL")]
+    assert mod.paper_ood("point-robot", "tcmrl", "no-cycl") == table3_ablations()[("point-robot", "ood", "no-cycl")][0]
+    assert mod.paper_ood("point-robot", "focal", "no-cycl") is None
+    queue = tmp_path / "queue.txt"
+    queue.write_text("# plan\ncpu:AVX512 data:cheetah-vel g1 g2\ncpu:AVX2 data:ant-goal g3  # note\ng1\ng4\n")
+    assert mod.queue_grids(str(queue)) == [("g1", "AVX512"), ("g2", "AVX512"), ("g3", "AVX2"), ("g4", "")]
+    bad = subprocess.run([sys.executable, path, "--queue", str(tmp_path / "none.txt")], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.txt" in bad.stderr

@@ -1,0 +1,171 @@
+"""Where every evidence run of the queue stands, as one markdown table read from files (nothing is written).
+
+The lanes' plan (grids/queue-next.txt: one line per job, ``cpu:KIND`` and ``data:FAMILY`` prefixes, then grid names;
+its done section lists finished grids without prefixes) spans machines that come and go: a run lives in runs/ on the
+machine that trains it, its checkpoint is committed under evidence/inflight/ (scripts/keep_inflight.sh) and its
+result files under evidence/ when it is meta-tested (scripts/archive_runs.sh). For each trial of each grid named,
+this script looks in all three, the way ``tcmrl sweep --plan`` looks at one (``tcmrl.sweep.trial_state``):
+
+- ``done``: meta-tested at the grid's steps (here or archived); its OOD and ID returns (mean over evaluation seeds),
+  the random policy's OOD return, its data's average (run.json), the share (OOD − random) / (data − random), and the
+  paper's OOD cell (Table 2; Table 3 for TCMRL's ablations);
+- ``partial N/M committed`` (evidence/inflight/ holds a checkpoint at least as new as this machine's) or ``N/M
+  here`` (only this machine has that step; ``running`` if a lane holds it now);
+- ``starts from N`` (a ``start_from`` trial whose source checkpoint exists), ``not started``, ``failed``,
+  ``other data`` (as ``--plan`` says them).
+
+    python scripts/evidence_status.py                       # the grids of grids/queue-next.txt
+    python scripts/evidence_status.py --queue logs/queue.txt
+    python scripts/evidence_status.py grids/humanoid-v2-s1-tcmrl.json ...   # these grids only (kind not known)
+
+Exit status 2 with one line for a missing or unreadable queue or grid file.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from tcmrl.errors import TcmrlError
+from tcmrl.sweep import load_grid, trial_state, trials
+from tcmrl.train import evaluated_at
+
+
+def queue_grids(path: str) -> list[tuple[str, str]]:
+    """(grid name, CPU kind or "") for every grid a queue file names, in its order, each once; ``data:`` jobs and
+    comments are not grids."""
+    try:
+        with open(path) as fh:
+            lines = fh.read().splitlines()
+    except OSError as e:
+        raise TcmrlError(f"{path}: cannot read the queue file ({e.strerror})") from None
+    seen, out = set(), []
+    for ln in lines:
+        words = ln.split("#", 1)[0].split()
+        kind = next((w.split(":", 1)[1] for w in words if w.startswith("cpu:")), "")
+        for w in words:
+            if ":" not in w and w not in seen:
+                seen.add(w)
+                out.append((w, kind))
+    return out
+
+
+def locations(run: str, evidence: str) -> tuple[str, str]:
+    """The archived and the committed in-flight copy of ``run``, as scripts/archive_runs.sh and keep_inflight.sh
+    name them: OUT/F/M/seedK -> EVIDENCE/basename(OUT)/F/M/seedK and EVIDENCE/inflight/basename(OUT)/F/M/seedK."""
+    out = os.path.dirname(os.path.dirname(os.path.dirname(os.path.normpath(run))))
+    rel = os.path.join(os.path.basename(out), os.path.relpath(run, out))
+    return os.path.join(evidence, rel), os.path.join(evidence, "inflight", rel)
+
+
+def trial_row(t: dict, kind: str, evidence: str) -> dict:
+    """One trial's state and, if done, its numbers; the freshest of its three locations wins."""
+    archived, inflight = locations(t["run"], evidence)
+    here = trial_state(t)
+    kind = data_kind([t["run"], archived, inflight]) or kind.replace("AVX512", "AVX-512")
+    row = {"run": t["run"], "kind": kind, "family": t["family"], "method": t["method"], "variant": t["variant"],
+           "seed": t["seed"],
+           "steps": here["steps"], "state": here["state"], "step": here["step"], "where": "here", "result": None}
+    if here["state"] == "done":
+        row["result"] = result(t["run"])
+        return row
+    if evaluated_at(archived) >= here["steps"]:
+        return {**row, "state": "done", "step": here["steps"], "where": "archived", "result": result(archived)}
+    kept = trial_state({**t, "run": inflight, "start_from": None})
+    if kept["state"] != "not started" and (kept["step"] >= here["step"] and here["state"] != "running"
+                                           or here["state"] == "not started"):  # safe in git at that step
+        row.update(state=kept["state"], step=kept["step"], where="committed")
+    elif here["note"].startswith("starts from"):  # --plan shows it partial at its source's step
+        row.update(state="starts from", where="here")
+    elif here["state"] == "not started" and t.get("start_from"):
+        src = trial_state({**t, "run": locations(t["start_from"], evidence)[1], "start_from": None})
+        if src["step"]:
+            row.update(state="starts from", step=src["step"], where="committed")
+    return row
+
+
+def data_kind(dirs: list[str]) -> str:
+    """The CPU kind the run's dataset was written on (run.json's data summary; docs/data.md: a file's bits depend
+    on it), from the first of ``dirs`` that records it, else ""."""
+    import json
+
+    for d in dirs:
+        try:
+            with open(os.path.join(d, "run.json")) as fh:
+                cpu = ((json.load(fh).get("data") or {}).get("summary") or {}).get("written_on") or {}
+        except (OSError, ValueError, AttributeError):
+            continue
+        if cpu.get("capability"):
+            return cpu["capability"].replace("AVX512", "AVX-512")
+    return ""
+
+
+def result(run: str) -> dict:
+    """The meta-test of a done run: OOD / ID returns, random policy, data average and share of the way to it."""
+    from tcmrl.analysis.report import _data_record, load_runs
+
+    r = load_runs([run])[0]
+    ood, rnd = r["res"]["ood"]["return"], r["res"]["ood"]["random_policy_return"]
+    rec = _data_record(r)
+    data = rec["avg"] if rec else None
+    return {"ood": ood, "id": r["res"]["id"]["return"], "random": rnd, "data": data,
+            "share": (ood - rnd) / (data - rnd) if data is not None and data > rnd else None}
+
+
+def paper_ood(family: str, method: str, variant: str) -> float | None:
+    """The paper's OOD mean for the trial: Table 2 for a method's full form, Table 3 for TCMRL's ablations."""
+    from tcmrl.analysis.report import paper_name
+    from tcmrl.envs import paper_family
+    from tcmrl.paper import table2_returns, table3_ablations
+
+    if variant != "full":
+        cell = table3_ablations().get((paper_family(family), "ood", variant)) if method == "tcmrl" else None
+        return cell[0] if cell else None
+    cells = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
+    return cells.get((paper_family(family), "ood", paper_name(method)))
+
+
+def format_rows(rows: list[dict]) -> list[str]:
+    f = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
+    out = ["| run | data kind | state | OOD | ID | random | data avg | share | paper OOD |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["state"] == "done":
+            state = f"done ({r['steps']})"
+        elif r["state"] == "not started":
+            state = "not started"
+        elif r["state"] == "starts from":
+            state = f"starts from {r['step']}/{r['steps']} {r['where']}"
+        else:
+            state = f"{r['state']} {r['step']}/{r['steps']} {r['where']}".rstrip()
+        res = r["result"] or {}
+        out.append(f"| {r['run']} | {r['kind']} | {state} | {f(res.get('ood'))} | {f(res.get('id'))} | "
+                   f"{f(res.get('random'))} | {f(res.get('data'))} | {f(res.get('share'))} | "
+                   f"{f(paper_ood(r['family'], r['method'], r['variant']))} |")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("grids", nargs="*", help="grid files (default: the grids the queue names)")
+    ap.add_argument("--queue", default="grids/queue-next.txt", help="the lanes' queue file")
+    ap.add_argument("--evidence", default="evidence", help="the committed evidence folder")
+    args = ap.parse_args(argv)
+    try:
+        named = [(g, "") for g in args.grids] or [(os.path.join("grids", f"{n}.json"), k)
+                                                 for n, k in queue_grids(args.queue)]
+        rows, seen = [], set()
+        for path, kind in named:
+            for t in trials(load_grid(path)):
+                if t["run"] not in seen:
+                    seen.add(t["run"])
+                    rows.append(trial_row(t, kind, args.evidence))
+    except TcmrlError as e:
+        print(f"evidence_status: {e}", file=sys.stderr)
+        return 2
+    print("\n".join(format_rows(rows)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
