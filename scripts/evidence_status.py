@@ -10,7 +10,8 @@ this script looks in all three, the way ``tcmrl sweep --plan`` looks at one (``t
   the random policy's OOD return, its data's average (run.json), the share (OOD − random) / (data − random), and the
   paper's OOD cell (Table 2; Table 3 for TCMRL's ablations);
 - ``partial N/M committed`` (evidence/inflight/ holds a checkpoint at least as new as this machine's) or ``N/M
-  here`` (only this machine has that step; ``running`` if a lane holds it now);
+  here`` (only this machine has that step; ``running`` if a lane holds it now), with the RL hours left as
+  ``--plan`` estimates them;
 - ``starts from N`` (a ``start_from`` trial whose source checkpoint exists), ``not started``, ``failed``,
   ``other data`` (as ``--plan`` says them).
 
@@ -65,22 +66,25 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
     kind = data_kind([t["run"], archived, inflight]) or kind.replace("AVX512", "AVX-512")
     row = {"run": t["run"], "kind": kind, "family": t["family"], "method": t["method"], "variant": t["variant"],
            "seed": t["seed"],
-           "steps": here["steps"], "state": here["state"], "step": here["step"], "where": "here", "result": None}
+           "steps": here["steps"], "state": here["state"], "step": here["step"], "where": "here", "result": None,
+           "left": here["hours_left"]}
     if here["state"] == "done":
         row["result"] = result(t["run"])
         return row
     if evaluated_at(archived) >= here["steps"]:
-        return {**row, "state": "done", "step": here["steps"], "where": "archived", "result": result(archived)}
+        return {**row, "state": "done", "step": here["steps"], "where": "archived", "result": result(archived),
+                "left": 0.0}
     kept = trial_state({**t, "run": inflight, "start_from": None})
     if kept["state"] != "not started" and (kept["step"] >= here["step"] and here["state"] != "running"
                                            or here["state"] == "not started"):  # safe in git at that step
-        row.update(state=kept["state"], step=kept["step"], where="committed")
+        row.update(state=kept["state"], step=kept["step"], where="committed",
+                   left=kept["hours_left"] if kept["hours_left"] is not None else here["hours_left"])
     elif here["note"].startswith("starts from"):  # --plan shows it partial at its source's step
         row.update(state="starts from", where="here")
     elif here["state"] == "not started" and t.get("start_from"):
         src = trial_state({**t, "run": locations(t["start_from"], evidence)[1], "start_from": None})
         if src["step"]:
-            row.update(state="starts from", step=src["step"], where="committed")
+            row.update(state="starts from", step=src["step"], where="committed", left=src["hours_left"])
     return row
 
 
@@ -127,8 +131,8 @@ def paper_ood(family: str, method: str, variant: str) -> float | None:
 
 def format_rows(rows: list[dict]) -> list[str]:
     f = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
-    out = ["| run | data kind | state | OOD | ID | random | data avg | share | paper OOD |",
-           "|---|---|---|---|---|---|---|---|---|"]
+    out = ["| run | data kind | state | left (h, est.) | OOD | ID | random | data avg | share | paper OOD |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["state"] == "done":
             state = f"done ({r['steps']})"
@@ -139,7 +143,8 @@ def format_rows(rows: list[dict]) -> list[str]:
         else:
             state = f"{r['state']} {r['step']}/{r['steps']} {r['where']}".rstrip()
         res = r["result"] or {}
-        out.append(f"| {r['run']} | {r['kind']} | {state} | {f(res.get('ood'))} | {f(res.get('id'))} | "
+        left = "" if r["state"] == "done" or r["left"] is None else f"{r['left']:.1f}"
+        out.append(f"| {r['run']} | {r['kind']} | {state} | {left} | {f(res.get('ood'))} | {f(res.get('id'))} | "
                    f"{f(res.get('random'))} | {f(res.get('data'))} | {f(res.get('share'))} | "
                    f"{f(paper_ood(r['family'], r['method'], r['variant']))} |")
     return out

@@ -1223,6 +1223,7 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     assert all(r["state"] == "not started" for r in status("new", evidence, steps=12, seeds=[5]).values())
     lines = mod.format_rows(list(longer.values()))
     assert len(lines) == 6 and "| AVX2 | partial 6/12 here |" in lines[2]
+    assert all(r["left"] and r["left"] > 0 for r in longer.values()) and all(r["left"] == 0 for r in here.values())
     from tcmrl.paper import table2_returns, table3_ablations
 
     t2 = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
