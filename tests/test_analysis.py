@@ -1178,6 +1178,7 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     finds them partial, here or committed (scripts/keep_inflight.sh); a start_from trial starts from its source's
     step; the queue's cpu: tags and data: jobs are read as the lanes read them; a bad queue is one line, exit 2."""
     import importlib.util
+    import shutil
     import subprocess
     import sys
 
@@ -1187,7 +1188,11 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     out, runs = tiny_sweep
-    grid = json.loads((out / "grid.json").read_text())
+    # a copy of the tiny runs as they were trained (other tests of this module leave refusals in their error.log)
+    machine = tmp_path / "machine" / "runs"
+    shutil.copytree(out / "runs", machine, ignore=shutil.ignore_patterns("error.log", ".lock", "report"))
+    runs = [str(machine / os.path.relpath(r, out / "runs")) for r in runs]
+    grid = dict(json.loads((out / "grid.json").read_text()), out=str(machine))
 
     def status(name, evidence, **changes):
         p = tmp_path / f"{name}.json"
