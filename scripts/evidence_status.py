@@ -10,8 +10,8 @@ this script looks in all three, the way ``tcmrl sweep --plan`` looks at one (``t
   the random policy's OOD return, its data's average (run.json), the share (OOD − random) / (data − random), and the
   paper's OOD cell (Table 2; Table 3 for TCMRL's ablations);
 - ``partial N/M committed`` (evidence/inflight/ holds a checkpoint at least as new as this machine's) or ``N/M
-  here`` (only this machine has that step; ``running`` if a lane holds it now), with the RL hours left as
-  ``--plan`` estimates them;
+  here`` (only this machine has that step; ``running`` if a lane holds it now: the step it has logged, and its last
+  checkpoint where that is older), with the RL hours left as ``--plan`` estimates them;
 - ``starts from N`` (a ``start_from`` trial whose source checkpoint exists), ``not started``, ``failed``,
   ``other data`` (as ``--plan`` says them).
 
@@ -28,7 +28,7 @@ import os
 import sys
 
 from tcmrl.errors import TcmrlError
-from tcmrl.sweep import load_grid, trial_state, trials
+from tcmrl.sweep import _checkpoint_summary, load_grid, trial_state, trials
 from tcmrl.train import evaluated_at
 
 
@@ -67,7 +67,10 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
     row = {"run": t["run"], "kind": kind, "family": t["family"], "method": t["method"], "variant": t["variant"],
            "seed": t["seed"],
            "steps": here["steps"], "state": here["state"], "step": here["step"], "where": "here", "result": None,
-           "left": here["hours_left"]}
+           "left": here["hours_left"], "checkpoint": None}
+    if here["state"] == "running":  # the step a lane has logged; what a restart resumes from is its checkpoint
+        ck = _checkpoint_summary(t["run"])
+        row["checkpoint"] = ck.get("step") if ck else None
     if here["state"] == "done":
         row["result"] = result(t["run"])
         return row
@@ -142,6 +145,8 @@ def format_rows(rows: list[dict]) -> list[str]:
             state = f"starts from {r['step']}/{r['steps']} {r['where']}"
         else:
             state = f"{r['state']} {r['step']}/{r['steps']} {r['where']}".rstrip()
+            if r.get("checkpoint") is not None and r["checkpoint"] != r["step"]:
+                state += f" (checkpoint {r['checkpoint']})"
         res = r["result"] or {}
         left = "" if r["state"] == "done" or r["left"] is None else f"{r['left']:.1f}"
         out.append(f"| {r['run']} | {r['kind']} | {state} | {left} | {f(res.get('ood'))} | {f(res.get('id'))} | "

@@ -1229,6 +1229,14 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     lines = mod.format_rows(list(longer.values()))
     assert len(lines) == 6 and "| AVX2 | partial 6/12 here |" in lines[2]
     assert all(r["left"] and r["left"] > 0 for r in longer.values()) and all(r["left"] == 0 for r in here.values())
+    from tcmrl.files import RunLock
+
+    with open(os.path.join(runs[0], "metrics.jsonl"), "a") as fh:  # a lane logged step 9 past its step-6 checkpoint
+        fh.write(json.dumps({"step": 9, "loss_q": 1.0}) + "\n")
+    with RunLock(runs[0]):
+        held = status("held", evidence, steps=12)[os.path.relpath(runs[0], grid["out"])]
+    assert (held["state"], held["step"], held["checkpoint"]) == ("running", 9, 6)
+    assert "| running 9/12 here (checkpoint 6) |" in mod.format_rows([held])[2]
     from tcmrl.paper import table2_returns, table3_ablations
 
     t2 = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
