@@ -24,6 +24,7 @@ Exit status 2 with one line for a missing or unreadable queue or grid file.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -109,27 +110,35 @@ def data_kind(dirs: list[str]) -> str:
 
 def result(run: str) -> dict:
     """The meta-test of a done run: OOD / ID returns, random policy, data average and share of the way to it."""
-    from tcmrl.analysis.report import _data_record, load_runs
+    from tcmrl.analysis.report import _data_record, load_runs, share_of_data
 
     r = load_runs([run])[0]
     ood, rnd = r["res"]["ood"]["return"], r["res"]["ood"]["random_policy_return"]
     rec = _data_record(r)
     data = rec["avg"] if rec else None
     return {"ood": ood, "id": r["res"]["id"]["return"], "random": rnd, "data": data,
-            "share": (ood - rnd) / (data - rnd) if data is not None and data > rnd else None}
+            "share": share_of_data(ood, rnd, data)}
+
+
+@functools.cache
+def _paper_tables() -> tuple[dict, dict]:
+    """Table 2's OOD means by (family, method) and Table 3's by (family, variant), read once."""
+    from tcmrl.paper import table2_returns, table3_ablations
+
+    t2 = {(r["family"], r["method"]): r["mean"] for r in table2_returns() if r["split"] == "ood"}
+    t3 = {(f, v): cell[0] for (f, split, v), cell in table3_ablations().items() if split == "ood"}
+    return t2, t3
 
 
 def paper_ood(family: str, method: str, variant: str) -> float | None:
     """The paper's OOD mean for the trial: Table 2 for a method's full form, Table 3 for TCMRL's ablations."""
     from tcmrl.analysis.report import paper_name
     from tcmrl.envs import paper_family
-    from tcmrl.paper import table2_returns, table3_ablations
 
+    t2, t3 = _paper_tables()
     if variant != "full":
-        cell = table3_ablations().get((paper_family(family), "ood", variant)) if method == "tcmrl" else None
-        return cell[0] if cell else None
-    cells = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
-    return cells.get((paper_family(family), "ood", paper_name(method)))
+        return t3.get((paper_family(family), variant)) if method == "tcmrl" else None
+    return t2.get((paper_family(family), paper_name(method)))
 
 
 def format_rows(rows: list[dict]) -> list[str]:

@@ -612,6 +612,12 @@ def aggregate_section(ctx: ReportContext) -> list[str]:
     return md
 
 
+def share_of_data(ret: float, rnd: float, data: float | None) -> float | None:
+    """(return − random) / (data − random): the share of the way from the random policy to the data's average
+    return; None where the data is unknown or no better than random (no way to go)."""
+    return (ret - rnd) / (data - rnd) if data is not None and data > rnd else None
+
+
 def data_relative_section(ctx: ReportContext) -> list[str]:
     """Returns relative to the data each side learnt from: our datasets are not the paper's (Table 9), so a return
     is also read as the share (return − random) / (data − random) of the way from the random policy to the data's
@@ -630,10 +636,10 @@ def data_relative_section(ctx: ReportContext) -> list[str]:
         if not have:
             continue
         rnd = float(np.mean([r["res"]["ood"]["random_policy_return"] for r, _ in have]))
-        ours = [(o["return"] - o["random_policy_return"]) / (avg - o["random_policy_return"])
-                for o, avg in ((r["res"]["ood"], avg) for r, avg in have) if avg > o["random_policy_return"]]
+        ours = [x for x in (share_of_data(r["res"]["ood"]["return"], r["res"]["ood"]["random_policy_return"], avg)
+                            for r, avg in have) if x is not None]
         p_ood, p_data = paper.get((paper_family(family), "ood", paper_name(method))), t9.get(paper_family(family))
-        p_frac = (p_ood - rnd) / (p_data - rnd) if p_ood is not None and p_data is not None and p_data > rnd else None
+        p_frac = share_of_data(p_ood, rnd, p_data) if p_ood is not None else None
         data = float(np.mean([avg for _, avg in have]))
         ood = mean_ci([r["res"]["ood"]["return"] for r, _ in have])
         cell = fmt(*mean_ci(ours)) if ours else "n/a (data not above random)"
