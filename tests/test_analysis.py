@@ -1248,3 +1248,27 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     assert mod.queue_grids(str(queue)) == [("g1", "AVX512"), ("g2", "AVX512"), ("g3", "AVX2"), ("g4", "")]
     bad = subprocess.run([sys.executable, path, "--queue", str(tmp_path / "none.txt")], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.txt" in bad.stderr
+
+
+def test_quickstart_runs_its_four_stages_end_to_end(tmp_path):
+    """README command 1's function, whole, at a few steps: collection, both methods trained side by side in two
+    processes, meta-tested, and a report that lists both; the printed step count is the one trained."""
+    from tcmrl.quickstart import quickstart
+
+    said = []
+    out = tmp_path / "qs"
+    path = quickstart(str(out), say=said.append, train_overrides=dict(steps=20, log_every=10, checkpoint_every=10,
+                                                                      eval_seeds=1),
+                      collect_overrides=dict(total_steps=600, keep_from=300, keep_to=600, n_traj=2))
+    text = "\n".join(said)
+    assert "(20 gradient steps each" in text
+    for m in ("tcmrl", "focal"):
+        res = json.load(open(out / "runs" / m / "eval" / "results.json"))
+        assert res["step"] == 20 and res["eval_seeds"] == [0]
+        assert f"  {m:6s} test tasks: return {res['ood']['return']:7.2f}" in text
+        assert np.isfinite(res["id"]["return"])
+    assert path == str(out / "report" / "report.md")
+    md = open(path).read()
+    assert "(tcmrl, full, K=16, seed 0, step 20," in md and "(focal, full, seed 0, step 20," in md
+    for f in ("table2.csv", "tsne-point-robot-tcmrl.png", "tsne-point-robot-focal.png", "adaptation-point-robot.png"):
+        assert os.path.getsize(out / "report" / f) > 0, f

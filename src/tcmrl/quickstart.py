@@ -19,20 +19,25 @@ from tcmrl.files import die_with_parent
 
 
 def _train_eval(args):
-    method, data, run, seed = args
+    cfg, run = args
     import torch
 
     torch.set_num_threads(1)
-    from tcmrl.config import make_train_config
     from tcmrl.train import train_and_evaluate
 
     os.environ["TCMRL_PLAIN_PROGRESS"] = "1"  # two workers, one terminal: a line every 30 s each, no bars
-    return train_and_evaluate(make_train_config("point-robot", method, preset="quick", data=data, seed=seed), run,
-                              progress=True)
+    return train_and_evaluate(cfg, run, progress=True)
 
 
-def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
+def quickstart(out: str = "quickstart", seed: int = 0, say=print, train_overrides: dict | None = None,
+               collect_overrides: dict | None = None) -> str:
+    """Run the four stages into ``out``; return the report folder.
+
+    ``train_overrides`` / ``collect_overrides``: fields on top of the ``quick`` train preset and collection
+    profile (the test suite runs the whole quickstart this way in seconds; the command line never sets them).
+    """
     from tcmrl.analysis.report import report
+    from tcmrl.config import make_train_config
     from tcmrl.data import collect, load
     from tcmrl.data.info import format_summary, summary
     from tcmrl.methods import FLAGSHIP, METHODS
@@ -42,13 +47,16 @@ def quickstart(out: str = "quickstart", seed: int = 0, say=print) -> str:
 
     t0 = time.time()
     say(f"[1/4] collecting the quick Point-Robot dataset into {out}/data (behaviour SAC per task) ...")
-    data = collect("point-robot", "quick", out_dir=os.path.join(out, "data"), progress=True)
+    data = collect("point-robot", "quick", out_dir=os.path.join(out, "data"), progress=True,
+                   **(collect_overrides or {}))
     say(format_summary(summary(load(data))))
-    say(f"[2/4] training {names} side by side (4,000 gradient steps each, 'quick' preset) ... "
-        f"[{time.time() - t0:.0f} s]")
     runs = {m: os.path.join(out, "runs", m) for m in methods}
+    cfgs = {m: make_train_config("point-robot", m, preset="quick", data=data, seed=seed, **(train_overrides or {}))
+            for m in methods}
+    say(f"[2/4] training {names} side by side ({cfgs[FLAGSHIP].steps:,} gradient steps each, 'quick' preset) ... "
+        f"[{time.time() - t0:.0f} s]")
     with ProcessPoolExecutor(max_workers=min(2, len(runs)), initializer=die_with_parent) as ex:
-        results = dict(zip(runs, ex.map(_train_eval, [(m, data, r, seed) for m, r in runs.items()])))
+        results = dict(zip(runs, ex.map(_train_eval, [(cfgs[m], r) for m, r in runs.items()])))
     say(f"[3/4] meta-tested on 20 unseen test tasks and 80 training tasks [{time.time() - t0:.0f} s]")
     for m, r in results.items():
         say(f"  {m:6s} test tasks: return {r['ood']['return']:7.2f} (offline-context protocol "
