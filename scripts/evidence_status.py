@@ -11,7 +11,10 @@ this script looks in all three, the way ``tcmrl sweep --plan`` looks at one (``t
   paper's OOD cell (Table 2; Table 3 for TCMRL's ablations);
 - ``partial N/M committed`` (evidence/inflight/ holds a checkpoint at least as new as this machine's) or ``N/M
   here`` (only this machine has that step; ``running`` if a lane holds it now: the step it has logged, and its last
-  checkpoint where that is older), with the RL hours left as ``--plan`` estimates them;
+  checkpoint where that is older), with the RL hours left as ``--plan`` estimates them, its last lane evaluation
+  (``eval/return_ood`` of metrics.jsonl: test tasks, one evaluation seed, every ``eval_every`` steps) and the
+  random policy's OOD return there (evaluation seed 0, as the final meta-test computes it), so that a run in
+  training can be read against the floor it must clear;
 - ``starts from N`` (a ``start_from`` trial whose source checkpoint exists), ``not started``, ``failed``,
   ``other data`` (as ``--plan`` says them).
 
@@ -68,13 +71,14 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
     row = {"run": t["run"], "kind": kind, "family": t["family"], "method": t["method"], "variant": t["variant"],
            "seed": t["seed"],
            "steps": here["steps"], "state": here["state"], "step": here["step"], "where": "here", "result": None,
-           "left": here["hours_left"], "checkpoint": None}
+           "left": here["hours_left"], "checkpoint": None, "lane_eval": None}
     if here["state"] == "running":  # the step a lane has logged; what a restart resumes from is its checkpoint
         ck = _checkpoint_summary(t["run"])
         row["checkpoint"] = ck.get("step") if ck else None
     if here["state"] == "done":
         row["result"] = result(t["run"])
         return row
+    row["lane_eval"] = last_lane_eval(t["run"])
     if evaluated_at(archived) >= here["steps"]:
         return {**row, "state": "done", "step": here["steps"], "where": "archived", "result": result(archived),
                 "left": 0.0}
@@ -83,6 +87,8 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
                                            or here["state"] == "not started"):  # safe in git at that step
         row.update(state=kept["state"], step=kept["step"], where="committed",
                    left=kept["hours_left"] if kept["hours_left"] is not None else here["hours_left"])
+        if not row["lane_eval"] or (last_lane_eval(inflight) or (-1,))[0] > row["lane_eval"][0]:
+            row["lane_eval"] = last_lane_eval(inflight)
     elif here["note"].startswith("starts from"):  # --plan shows it partial at its source's step
         row.update(state="starts from", where="here")
     elif here["state"] == "not started" and t.get("start_from"):
@@ -90,6 +96,36 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
         if src["step"]:
             row.update(state="starts from", step=src["step"], where="committed", left=src["hours_left"])
     return row
+
+
+def last_lane_eval(run: str) -> tuple[int, float] | None:
+    """(step, return) of the last ``eval/return_ood`` that training logged in ``run``'s metrics.jsonl, or None."""
+    import json
+
+    last = None
+    try:
+        with open(os.path.join(run, "metrics.jsonl")) as fh:
+            for ln in fh:
+                if "eval/return_ood" in ln:
+                    try:
+                        d = json.loads(ln)
+                        last = (int(d["step"]), float(d["eval/return_ood"]))
+                    except (ValueError, KeyError, TypeError):
+                        continue  # a line cut by a kill mid-write
+    except OSError:
+        return None
+    return last
+
+
+@functools.cache
+def random_ood(family: str) -> float:
+    """The random policy's mean return on ``family``'s test tasks at evaluation seed 0 (what ``evaluate_run``
+    reports as ``random_policy_return``); simulated once per family (seconds)."""
+    from tcmrl.envs import get_family
+    from tcmrl.evaluation import random_policy_return
+
+    fam = get_family(family)
+    return float(random_policy_return(fam, fam.test_tasks, seed=0).mean())
 
 
 def data_kind(dirs: list[str]) -> str:
@@ -143,8 +179,8 @@ def paper_ood(family: str, method: str, variant: str) -> float | None:
 
 def format_rows(rows: list[dict]) -> list[str]:
     f = lambda x: "" if x is None else f"{x:.2f}"  # noqa: E731
-    out = ["| run | data kind | state | left (h, est.) | OOD | ID | random | data avg | share | paper OOD |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| run | data kind | state | left (h, est.) | last lane eval (step) | OOD | ID | random | data avg | share "
+           "| paper OOD |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["state"] == "done":
             state = f"done ({r['steps']})"
@@ -157,9 +193,13 @@ def format_rows(rows: list[dict]) -> list[str]:
             if r.get("checkpoint") is not None and r["checkpoint"] != r["step"]:
                 state += f" (checkpoint {r['checkpoint']})"
         res = r["result"] or {}
+        lane = ""
+        if r["state"] != "done" and r.get("lane_eval"):
+            lane = f"{r['lane_eval'][1]:.2f} ({r['lane_eval'][0]})"
+            res = {"random": random_ood(r["family"])}
         left = "" if r["state"] == "done" or r["left"] is None else f"{r['left']:.1f}"
-        out.append(f"| {r['run']} | {r['kind']} | {state} | {left} | {f(res.get('ood'))} | {f(res.get('id'))} | "
-                   f"{f(res.get('random'))} | {f(res.get('data'))} | {f(res.get('share'))} | "
+        out.append(f"| {r['run']} | {r['kind']} | {state} | {left} | {lane} | {f(res.get('ood'))} | "
+                   f"{f(res.get('id'))} | {f(res.get('random'))} | {f(res.get('data'))} | {f(res.get('share'))} | "
                    f"{f(paper_ood(r['family'], r['method'], r['variant']))} |")
     return out
 

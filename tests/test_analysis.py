@@ -1232,11 +1232,17 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     from tcmrl.files import RunLock
 
     with open(os.path.join(runs[0], "metrics.jsonl"), "a") as fh:  # a lane logged step 9 past its step-6 checkpoint
+        fh.write(json.dumps({"step": 6, "eval/return_ood": -12.5}) + "\n" + '{"step": 8, "eval/return_ood": -3' + "\n")
         fh.write(json.dumps({"step": 9, "loss_q": 1.0}) + "\n")
     with RunLock(runs[0]):
         held = status("held", evidence, steps=12)[os.path.relpath(runs[0], grid["out"])]
     assert (held["state"], held["step"], held["checkpoint"]) == ("running", 9, 6)
     assert "| running 9/12 here (checkpoint 6) |" in mod.format_rows([held])[2]
+    # its last lane evaluation (a line cut mid-write skipped) beside the random policy as the meta-test computes it
+    rnd = json.load(open(os.path.join(runs[0], "eval", "results.json")))["ood"]["random_policy_return"]
+    assert held["lane_eval"] == (6, -12.5) and mod.random_ood("point-robot") == pytest.approx(rnd, abs=1e-5)
+    assert f"| -12.50 (6) |  |  | {rnd:.2f} |" in mod.format_rows([held])[2]
+    assert all(r["lane_eval"] is None for r in here.values())
     from tcmrl.paper import table2_returns, table3_ablations
 
     t2 = {(r["family"], r["split"], r["method"]): r["mean"] for r in table2_returns()}
