@@ -1278,3 +1278,66 @@ def test_quickstart_runs_its_four_stages_end_to_end(tmp_path):
     assert "(tcmrl, full, K=16, seed 0, step 20," in md and "(focal, full, seed 0, step 20," in md
     for f in ("table2.csv", "tsne-point-robot-tcmrl.png", "tsne-point-robot-focal.png", "adaptation-point-robot.png"):
         assert os.path.getsize(out / "report" / f) > 0, f
+
+
+def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
+    """scripts/diagnose_humanoid_data.py: on an episode of the real env, its progress term (the reward less the
+    alive bonus, the scaled control cost and the next observation's impact) equals the env's own
+    ``info["progress"]``, and its torso-velocity progress along each task's direction equals a per-step loop over
+    the simulator's qvel; on a collected file it prints a row per behaviour checkpoint; bad input, status 2."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from tcmrl.data import collect
+    from tcmrl.envs import get_family
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sys.path.insert(0, os.path.join(root, "scripts"))
+    try:
+        from diagnose_humanoid_data import decompose
+    finally:
+        sys.path.pop(0)
+    fam = get_family("humanoid-dir")
+    dirs = np.array([fam.task_params(i)["direction"][0] for i in range(fam.n_tasks)])
+    env, g = fam.make_env(3), np.random.default_rng(0)
+    o, _ = env.reset(seed=0)
+    obs, nxt, act, rew, prog, vel = [], [], [], [], [], []
+    for _ in range(40):
+        a = g.uniform(-1, 1, 17).astype(np.float32)
+        vel.append(env.unwrapped.data.qvel[:2].copy())
+        o2, r, term, trunc, info = env.step(a)
+        obs.append(o), nxt.append(o2), act.append(a), rew.append(r), prog.append(info["progress"])
+        o = o2
+        if term or trunc:
+            break
+    env.close()
+    n, pad = len(rew), 45
+
+    def z(x):  # one trajectory padded past its length, as the file stores it
+        x = np.asarray(x, np.float32)
+        return np.concatenate([x, np.full((pad - n, *x.shape[1:]), 7.0, np.float32)])[None]
+
+    model = env.unwrapped.model
+    ds = SimpleNamespace(rewards=z(rew), actions=z(act), lengths=np.array([n]), task_id=np.array([3]),
+                         checkpoint_id=np.array([0]), directions=dirs, ctrl_range=model.actuator_ctrlrange.T.copy(),
+                         velocity=z(obs)[..., model.nq - 2:model.nq], cfrc_next=z(nxt)[..., -6 * (model.nbody - 1):])
+    parts = decompose(ds)  # the padding (7.0) past the episode's length must not count
+    assert parts["progress"][0] == pytest.approx(sum(prog), abs=1e-3) and parts["alive"][0] == 5.0 * n
+    assert parts["return"][0] == pytest.approx(sum(rew), rel=1e-5)
+    per_task = [sum(0.25 * (np.cos(t) * v[0] + np.sin(t) * v[1]) for v in vel) for t in dirs]
+    assert parts["proxy_own"][0] == pytest.approx(per_task[3], abs=1e-4)
+    assert parts["proxy_other"][0] == pytest.approx((sum(per_task) - per_task[3]) / (len(dirs) - 1), abs=1e-4)
+    spread = np.mean([np.std([0.25 * (np.cos(t) * v[0] + np.sin(t) * v[1]) for t in dirs]) for v in vel])
+    assert parts["direction_spread"] == pytest.approx(spread, rel=1e-4)
+
+    data = collect("humanoid-dir", "quick", out_dir=str(tmp_path), progress=False, total_steps=60, random_steps=60,
+                   update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=1)
+    script = os.path.join(root, "scripts", "diagnose_humanoid_data.py")
+    p = subprocess.run([sys.executable, script, data, "--runs", str(tmp_path / "norun")], capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr
+    assert any(ln.startswith(f"| 60 | {fam.n_tasks} |") for ln in p.stdout.splitlines())
+    assert f"| {tmp_path / 'norun'} | no context distances logged |" in p.stdout
+    bad = subprocess.run([sys.executable, script, str(tmp_path / "none.h5")], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.h5" in bad.stderr

@@ -1,0 +1,140 @@
+"""Humanoid-Dir: how much of a dataset's return depends on the task (the walking direction)?
+
+Humanoid-Dir's reward (``tcmrl.envs.mujoco_tasks.HumanoidDirEnv._reward``) is
+``0.25 d·v_com - 0.1 |a|^2 - min(5e-7 |cfrc_ext|^2, 10) + 5``: only the progress term ``0.25 d·v_com`` names
+the task ``d``, the alive bonus 5 does not. Per behaviour checkpoint of the file, this prints the trajectories'
+mean length and return split into its terms (alive, control, impact from the next observation's ``cfrc_ext``,
+and progress by subtraction, exact), and the progress the same trajectories would earn under the *other* tasks'
+directions (from the torso's x-y velocity in the observation, ``qvel[0:2]``, as a proxy for the centre of mass;
+its own-direction value is printed beside the exact one to show the proxy's error). A dataset whose progress
+along its own direction is no larger than along the others' holds behaviour that does not depend on the task:
+offline, a context can then only help a policy survive, not walk its task's way.
+
+With ``--runs DIR ...`` it adds each run's last logged context distances (``ctx_dist_intra`` / ``ctx_dist_inter``,
+metrics.jsonl): a ratio near 1 says the contexts do not separate the tasks.
+
+    python scripts/diagnose_humanoid_data.py datasets/humanoid-dir-fast.h5 [--runs runs/v2/humanoid-dir/*/seed1]
+
+Exit status 2 with one line for a missing file or a dataset of another family.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+ALIVE, PROGRESS, CTRL, IMPACT, IMPACT_MAX = 5.0, 0.25, 0.1, 5e-7, 10.0  # HumanoidDirEnv._reward's constants
+
+
+def decompose(ds) -> dict:
+    """Per trajectory: length, return, and its alive / control / impact / progress parts (summed over valid
+    steps); progress along its own direction (exact, from the reward) and along the other tasks' (torso proxy)."""
+    mask = np.arange(ds.rewards.shape[1])[None, :] < ds.lengths[:, None]
+    lo, hi = ds.ctrl_range
+    ctrl = CTRL * np.square(lo + 0.5 * (ds.actions + 1.0) * (hi - lo)).sum(-1)  # the env's scale_action
+    impact = np.minimum(IMPACT * np.square(ds.cfrc_next).sum(-1), IMPACT_MAX)
+    progress = ds.rewards - ALIVE + ctrl + impact
+    dirs = np.stack([np.cos(ds.directions), np.sin(ds.directions)], 1)  # (tasks, 2)
+    proxy = PROGRESS * np.einsum("ntk,mk->nm", ds.velocity * mask[..., None], dirs)  # (trajectories, tasks)
+    own = proxy[np.arange(len(ds.task_id)), ds.task_id]
+    own_step = PROGRESS * np.einsum("ntk,nk->nt", ds.velocity, dirs[ds.task_id])
+    corr = float(np.corrcoef(progress[mask], own_step[mask])[0, 1])  # how well the torso stands in for the COM
+    # per step, how far the task-naming term moves between directions, against the reward's own spread
+    spread = float(np.std(PROGRESS * ds.velocity[mask] @ dirs.T, axis=1).mean())
+    m = lambda x: (x * mask).sum(1)  # noqa: E731
+    return {"length": ds.lengths.astype(float), "return": m(ds.rewards), "alive": ALIVE * mask.sum(1),
+            "ctrl": -m(ctrl), "impact": -m(impact), "progress": m(progress), "proxy_own": own,
+            "proxy_other": (proxy.sum(1) - own) / (dirs.shape[0] - 1), "checkpoint": ds.checkpoint_id,
+            "proxy_corr": corr, "direction_spread": spread, "reward_std": float(ds.rewards[mask].std())}
+
+
+class _Data:
+    """The parts of one Humanoid-Dir file that ``decompose`` reads: the torso's x-y velocity (``qvel[0:2]``, after
+    ``qpos[2:]`` in the Gymnasium v5 observation), the next observation's ``cfrc_ext[1:]`` (its last block), the
+    actions and rewards; the actuators' control range from the env's model."""
+
+    def __init__(self, path: str):
+        import h5py
+
+        from tcmrl.envs import get_family
+        from tcmrl.errors import TcmrlError
+
+        if not os.path.isfile(path):
+            raise TcmrlError(f"{path}: no such dataset file")
+        with h5py.File(path, "r") as f:
+            self.family = str(f.attrs.get("family", ""))
+            if self.family != "humanoid-dir":
+                raise TcmrlError(f"{path}: field 'family' is {self.family!r}, this script reads humanoid-dir files")
+            env = get_family(self.family).make_env(0)
+            model = env.unwrapped.model
+            nq, nbody, self.ctrl_range = model.nq, model.nbody, model.actuator_ctrlrange.T.copy()
+            env.close()
+            t = f["trajectories"]
+            self.lengths, self.task_id, self.checkpoint_id = t["lengths"][:], t["task_id"][:], t["checkpoint_id"][:]
+            self.velocity = t["observations"][:, :, nq - 2:nq]
+            self.cfrc_next = t["next_observations"][:, :, -6 * (nbody - 1):]
+            self.actions, self.rewards = t["actions"][:], t["rewards"][:]
+            self.directions = f["tasks/params/direction"][:, 0]
+
+
+def table(parts: dict) -> list[str]:
+    cols = ("length", "return", "alive", "ctrl", "impact", "progress", "proxy_own", "proxy_other")
+    out = ["| behaviour checkpoint | trajectories | " + " | ".join(cols) + " |", "|---" * (len(cols) + 2) + "|"]
+    ck = parts["checkpoint"]
+    for c in [*np.unique(ck), None]:
+        sel = np.ones_like(ck, bool) if c is None else ck == c
+        cells = " | ".join(f"{parts[k][sel].mean():.2f}" for k in cols)
+        out.append(f"| {'all' if c is None else int(c)} | {int(sel.sum())} | {cells} |")
+    return out
+
+
+def run_rows(runs: list[str]) -> list[str]:
+    out = ["| run | step | ctx_dist_intra | ctx_dist_inter | intra / inter |", "|---|---|---|---|---|"]
+    for r in runs:
+        last = None
+        try:
+            with open(os.path.join(r, "metrics.jsonl")) as fh:
+                for ln in fh:
+                    if "ctx_dist_intra" in ln:
+                        try:
+                            last = json.loads(ln)
+                        except ValueError:
+                            continue
+        except OSError:
+            pass
+        if last:
+            out.append(f"| {r} | {last['step']} | {last['ctx_dist_intra']:.3f} | {last['ctx_dist_inter']:.3f} | "
+                       f"{last['ctx_dist_intra'] / last['ctx_dist_inter']:.3f} |")
+        else:
+            out.append(f"| {r} | no context distances logged | | | |")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tcmrl.errors import TcmrlError
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("data", help="a humanoid-dir dataset file")
+    ap.add_argument("--runs", nargs="*", default=[], help="runs whose last context distances to show")
+    args = ap.parse_args(argv)
+    try:
+        ds = _Data(args.data)
+    except (TcmrlError, OSError) as e:
+        print(f"diagnose_humanoid_data: {e}", file=sys.stderr)
+        return 2
+    parts = decompose(ds)
+    print("\n".join(table(parts)))
+    print(f"\nper step, the exact progress term against its torso proxy: correlation {parts['proxy_corr']:.3f}; "
+          f"the proxy's spread across the tasks' directions (std) {parts['direction_spread']:.3f}, the reward's "
+          f"{parts['reward_std']:.3f}")
+    if args.runs:
+        print()
+        print("\n".join(run_rows(args.runs)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
