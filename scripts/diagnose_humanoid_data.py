@@ -20,7 +20,6 @@ Exit status 2 with one line for a missing file or a dataset of another family.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -92,22 +91,17 @@ def table(parts: dict) -> list[str]:
 
 
 def run_rows(runs: list[str]) -> list[str]:
+    from tcmrl.analysis.curves import read_curve
+    from tcmrl.errors import TcmrlError
+
     out = ["| run | step | ctx_dist_intra | ctx_dist_inter | intra / inter |", "|---|---|---|---|---|"]
     for r in runs:
-        last = None
         try:
-            with open(os.path.join(r, "metrics.jsonl")) as fh:
-                for ln in fh:
-                    if "ctx_dist_intra" in ln:
-                        try:
-                            last = json.loads(ln)
-                        except ValueError:
-                            continue
-        except OSError:
-            pass
-        if last:
-            out.append(f"| {r} | {last['step']} | {last['ctx_dist_intra']:.3f} | {last['ctx_dist_inter']:.3f} | "
-                       f"{last['ctx_dist_intra'] / last['ctx_dist_inter']:.3f} |")
+            (steps, intra), (_, inter) = read_curve(r, "ctx_dist_intra"), read_curve(r, "ctx_dist_inter")
+        except TcmrlError:
+            steps = []
+        if len(steps):
+            out.append(f"| {r} | {steps[-1]} | {intra[-1]:.3f} | {inter[-1]:.3f} | {intra[-1] / inter[-1]:.3f} |")
         else:
             out.append(f"| {r} | no context distances logged | | | |")
     return out

@@ -100,21 +100,13 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
 
 def last_lane_eval(run: str) -> tuple[int, float] | None:
     """(step, return) of the last ``eval/return_ood`` that training logged in ``run``'s metrics.jsonl, or None."""
-    import json
+    from tcmrl.analysis.curves import read_curve
 
-    last = None
     try:
-        with open(os.path.join(run, "metrics.jsonl")) as fh:
-            for ln in fh:
-                if "eval/return_ood" in ln:
-                    try:
-                        d = json.loads(ln)
-                        last = (int(d["step"]), float(d["eval/return_ood"]))
-                    except (ValueError, KeyError, TypeError):
-                        continue  # a line cut by a kill mid-write
-    except OSError:
+        steps, values = read_curve(run, "eval/return_ood")
+    except TcmrlError:
         return None
-    return last
+    return (int(steps[-1]), float(values[-1])) if len(steps) else None
 
 
 @functools.cache

@@ -657,6 +657,16 @@ def test_plot_training_curves(tiny_sweep, tmp_path, capsys):
     assert steps == [2, 4] and n == 2
     assert mean[0] == pytest.approx((r0[0]["eval/return_ood"] + r1[0]["eval/return_ood"]) / 2)
     assert main(["plot", runs[0], "--out", str(out)]) == 2  # eval_every = 0: nothing to plot, one line
+    from tcmrl.analysis.curves import read_curve
+
+    log = tmp_path / "s0" / "metrics.jsonl"
+    with open(log, "a") as fh:  # a line a running (or killed) trainer has not finished writing: skipped
+        fh.write('{"step": 6, "eval/return_ood": -1')
+    assert read_curve(str(tmp_path / "s0"), "eval/return_ood")[0].tolist() == [2, 4]
+    with open(log, "a") as fh:  # the same line inside the file: an error naming the file and its line
+        fh.write("\n" + json.dumps({"step": 8}) + "\n")
+    with pytest.raises(ConfigError, match=f"{log}: line {len(open(log).readlines()) - 1} is not JSON"):
+        read_curve(str(tmp_path / "s0"), "eval/return_ood")
 
 
 def test_iqm_and_probability_of_improvement_against_loops():
@@ -1232,13 +1242,13 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     from tcmrl.files import RunLock
 
     with open(os.path.join(runs[0], "metrics.jsonl"), "a") as fh:  # a lane logged step 9 past its step-6 checkpoint
-        fh.write(json.dumps({"step": 6, "eval/return_ood": -12.5}) + "\n" + '{"step": 8, "eval/return_ood": -3' + "\n")
-        fh.write(json.dumps({"step": 9, "loss_q": 1.0}) + "\n")
+        fh.write(json.dumps({"step": 6, "eval/return_ood": -12.5}) + "\n")
+        fh.write(json.dumps({"step": 9, "loss_q": 1.0}) + "\n" + '{"step": 10, "eval/return_ood": -3')  # mid-write
     with RunLock(runs[0]):
         held = status("held", evidence, steps=12)[os.path.relpath(runs[0], grid["out"])]
     assert (held["state"], held["step"], held["checkpoint"]) == ("running", 9, 6)
     assert "| running 9/12 here (checkpoint 6) |" in mod.format_rows([held])[2]
-    # its last lane evaluation (a line cut mid-write skipped) beside the random policy as the meta-test computes it
+    # its last lane evaluation (the line being written skipped) beside the random policy as the meta-test computes it
     rnd = json.load(open(os.path.join(runs[0], "eval", "results.json")))["ood"]["random_policy_return"]
     assert held["lane_eval"] == (6, -12.5) and mod.random_ood("point-robot") == pytest.approx(rnd, abs=1e-5)
     assert f"| -12.50 (6) |  |  | {rnd:.2f} |" in mod.format_rows([held])[2]

@@ -23,6 +23,9 @@ from tcmrl.errors import ConfigError
 
 
 def read_curve(run_dir: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """(steps, values) of ``metric`` in ``run_dir``'s metrics.jsonl. A last line without its newline is a write
+    in progress or torn by a kill (the resume drops it, ``JsonlLogger``) and is skipped; any other line that is
+    not JSON is an error naming the file and line."""
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
         raise ConfigError(f"{run_dir}: not a run directory (no metrics.jsonl)")
@@ -32,6 +35,8 @@ def read_curve(run_dir: str, metric: str) -> tuple[np.ndarray, np.ndarray]:
             try:
                 row = json.loads(line)
             except ValueError:
+                if not line.endswith("\n"):
+                    break
                 raise ConfigError(f"{path}: line {i + 1} is not JSON") from None
             if isinstance(row, dict) and metric in row:
                 steps.append(int(row["step"]))
