@@ -111,8 +111,9 @@ def last_lane_eval(run: str) -> tuple[int, float] | None:
 
 @functools.cache
 def random_ood(family: str) -> float:
-    """The random policy's mean return on ``family``'s test tasks at evaluation seed 0 (what ``evaluate_run``
-    reports as ``random_policy_return``); simulated once per family (seconds)."""
+    """The random policy's mean return on ``family``'s test tasks (its default tasks and split, as every queued
+    grid uses) at evaluation seed 0 (what ``evaluate_run`` reports as ``random_policy_return``); simulated once
+    per family (seconds)."""
     from tcmrl.envs import get_family
     from tcmrl.evaluation import random_policy_return
 

@@ -31,7 +31,7 @@ def _train_eval(args):
 
 def quickstart(out: str = "quickstart", seed: int = 0, say=print, train_overrides: dict | None = None,
                collect_overrides: dict | None = None) -> str:
-    """Run the four stages into ``out``; return the report folder.
+    """Run the four stages into ``out``; return the report's path (``out/report/report.md``).
 
     ``train_overrides`` / ``collect_overrides``: fields on top of the ``quick`` train preset and collection
     profile (the test suite runs the whole quickstart this way in seconds; the command line never sets them).
