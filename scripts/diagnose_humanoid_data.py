@@ -10,6 +10,12 @@ its own-direction value is printed beside the exact one to show the proxy's erro
 along its own direction is no larger than along the others' holds behaviour that does not depend on the task:
 offline, a context can then only help a policy survive, not walk its task's way.
 
+It then asks whether the file names the direction at all, to a reader who knows the reward's form: per
+trajectory, and per window of ``--window`` consecutive steps (random windows, seeded), the least-squares
+direction ``d`` that explains the exact progress term by the torso velocity (``0.25 d·v``), and its angle's error
+from the task's direction (uniform guessing: a median of 90°). An encoder sees far less than this: it must learn
+the reward's form from the data.
+
 With ``--runs DIR ...`` it adds each run's last logged context distances (``ctx_dist_intra`` / ``ctx_dist_inter``,
 metrics.jsonl): a ratio near 1 says the contexts do not separate the tasks.
 
@@ -47,7 +53,36 @@ def decompose(ds) -> dict:
     return {"length": ds.lengths.astype(float), "return": m(ds.rewards), "alive": ALIVE * mask.sum(1),
             "ctrl": -m(ctrl), "impact": -m(impact), "progress": m(progress), "proxy_own": own,
             "proxy_other": (proxy.sum(1) - own) / (dirs.shape[0] - 1), "checkpoint": ds.checkpoint_id,
-            "proxy_corr": corr, "direction_spread": spread, "reward_std": float(ds.rewards[mask].std())}
+            "proxy_corr": corr, "progress_step": progress, "direction_spread": spread,
+            "reward_std": float(ds.rewards[mask].std())}
+
+
+def direction_errors(velocity: np.ndarray, progress_v: np.ndarray, mask: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """|angle error| (degrees) of the least-squares ``d`` with ``progress_v[n, t] = d · velocity[n, t]`` over the
+    ``mask``ed steps of each row n, against the true direction ``theta[n]``: the 2x2 normal equations per row."""
+    vm = velocity * mask[..., None]
+    ata = np.einsum("ntk,ntl->nkl", vm, vm)
+    atb = np.einsum("ntk,nt->nk", vm, progress_v * mask)
+    d = np.linalg.solve(ata + 1e-9 * np.eye(2), atb[..., None])[..., 0]
+    return np.degrees(np.abs(np.angle(np.exp(1j * (np.arctan2(d[:, 1], d[:, 0]) - theta)))))
+
+
+def identifiability(ds, parts: dict, window: int, seed: int = 0) -> list[str]:
+    """The direction read back from whole trajectories and from ``window``-step windows (one random window per
+    trajectory long enough), as markdown rows."""
+    mask = np.arange(ds.rewards.shape[1])[None, :] < ds.lengths[:, None]
+    pv = parts["progress_step"] / PROGRESS
+    theta = ds.directions[ds.task_id]
+    rows = [("whole trajectories", direction_errors(ds.velocity, pv, mask, theta))]
+    ok = np.flatnonzero(ds.lengths >= window)
+    start = np.random.default_rng(seed).integers(0, ds.lengths[ok] - window + 1)
+    idx = start[:, None] + np.arange(window)
+    take = lambda x: np.take_along_axis(x[ok], idx.reshape(idx.shape + (1,) * (x.ndim - 2)), 1)  # noqa: E731
+    rows.append((f"{window}-step windows", direction_errors(take(ds.velocity), take(pv),
+                                                            np.ones(idx.shape, bool), theta[ok])))
+    out = ["| read from | rows | median error (deg) | share within 30 deg |", "|---|---|---|---|"]
+    out += [f"| {name} | {len(e)} | {np.median(e):.1f} | {(e < 30).mean():.2f} |" for name, e in rows]
+    return out
 
 
 class _Data:
@@ -113,8 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data", help="a humanoid-dir dataset file")
     ap.add_argument("--runs", nargs="*", default=[], help="runs whose last context distances to show")
+    ap.add_argument("--window", type=int, default=8, help="steps per window of the identifiability table")
     args = ap.parse_args(argv)
     try:
+        if args.window < 2:
+            raise TcmrlError(f"--window must be at least 2 steps (two unknowns per window), got {args.window}")
         ds = _Data(args.data)
     except (TcmrlError, OSError) as e:
         print(f"diagnose_humanoid_data: {e}", file=sys.stderr)
@@ -124,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nper step, the exact progress term against its torso proxy: correlation {parts['proxy_corr']:.3f}; "
           f"the proxy's spread across the tasks' directions (std) {parts['direction_spread']:.3f}, the reward's "
           f"{parts['reward_std']:.3f}")
+    print()
+    print("\n".join(identifiability(ds, parts, args.window)))
     if args.runs:
         print()
         print("\n".join(run_rows(args.runs)))

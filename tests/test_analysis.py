@@ -1305,7 +1305,7 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.join(root, "scripts"))
     try:
-        from diagnose_humanoid_data import decompose
+        from diagnose_humanoid_data import decompose, direction_errors
     finally:
         sys.path.pop(0)
     fam = get_family("humanoid-dir")
@@ -1341,6 +1341,16 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
     spread = np.mean([np.std([0.25 * (np.cos(t) * v[0] + np.sin(t) * v[1]) for t in dirs]) for v in vel])
     assert parts["direction_spread"] == pytest.approx(spread, rel=1e-4)
 
+    # the direction read back by least squares: a loop of np.linalg.lstsq on random rows, and exact when it holds
+    g = np.random.default_rng(1)
+    v, theta, m = g.normal(size=(6, 12, 2)), g.uniform(0, 2 * np.pi, 6), g.random((6, 12)) < 0.7
+    pv = g.normal(size=(6, 12))
+    for k in range(6):
+        x = np.linalg.lstsq(v[k][m[k]], pv[k][m[k]], rcond=None)[0]
+        want = np.degrees(abs(np.angle(np.exp(1j * (np.arctan2(x[1], x[0]) - theta[k])))))
+        assert direction_errors(v, pv, m, theta)[k] == pytest.approx(want, abs=1e-6)
+    exact = np.einsum("ntk,nk->nt", v, np.stack([np.cos(theta), np.sin(theta)], 1))
+    assert np.all(direction_errors(v, exact, m, theta) < 1e-4)
     data = collect("humanoid-dir", "quick", out_dir=str(tmp_path), progress=False, total_steps=60, random_steps=60,
                    update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=1)
     script = os.path.join(root, "scripts", "diagnose_humanoid_data.py")
@@ -1349,5 +1359,8 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
     assert p.returncode == 0, p.stderr
     assert any(ln.startswith(f"| 60 | {fam.n_tasks} |") for ln in p.stdout.splitlines())
     assert f"| {tmp_path / 'norun'} | no context distances logged |" in p.stdout
+    assert f"| whole trajectories | {fam.n_tasks} |" in p.stdout
+    short = subprocess.run([sys.executable, script, data, "--window", "1"], capture_output=True, text=True)
+    assert short.returncode == 2 and short.stderr.count("\n") == 1 and "--window" in short.stderr
     bad = subprocess.run([sys.executable, script, str(tmp_path / "none.h5")], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.h5" in bad.stderr
