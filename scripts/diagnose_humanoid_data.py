@@ -54,7 +54,9 @@ def decompose(ds) -> dict:
             "ctrl": -m(ctrl), "impact": -m(impact), "progress": m(progress), "proxy_own": own,
             "proxy_other": (proxy.sum(1) - own) / (dirs.shape[0] - 1), "checkpoint": ds.checkpoint_id,
             "proxy_corr": corr, "progress_step": progress, "direction_spread": spread,
-            "reward_std": float(ds.rewards[mask].std())}
+            "reward_std": float(ds.rewards[mask].std()), "step_std": {k: float(x[mask].std()) for k, x in
+                                                                   (("ctrl", ctrl), ("impact", impact),
+                                                                    ("progress", progress))}}
 
 
 def direction_errors(velocity: np.ndarray, progress_v: np.ndarray, mask: np.ndarray, theta: np.ndarray) -> np.ndarray:
@@ -161,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(table(parts)))
     print(f"\nper step, the exact progress term against its torso proxy: correlation {parts['proxy_corr']:.3f}; "
           f"the proxy's spread across the tasks' directions (std) {parts['direction_spread']:.3f}, the reward's "
-          f"{parts['reward_std']:.3f}")
+          f"{parts['reward_std']:.3f}; the terms' own stds: "
+          + ", ".join(f"{k} {v:.3f}" for k, v in parts["step_std"].items()))
     print()
     print("\n".join(identifiability(ds, parts, args.window)))
     if args.runs:
