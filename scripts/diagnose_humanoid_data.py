@@ -25,7 +25,6 @@ Exit status 2 with one line for a missing file or a dataset of another family.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
@@ -145,16 +144,16 @@ def run_rows(runs: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tcmrl.cli import _int_in, _Parser
     from tcmrl.errors import TcmrlError
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = _Parser(description=__doc__.split("\n\n")[0])  # usage errors in one line, exit 2, as the CLI's
     ap.add_argument("data", help="a humanoid-dir dataset file")
     ap.add_argument("--runs", nargs="*", default=[], help="runs whose last context distances to show")
-    ap.add_argument("--window", type=int, default=8, help="steps per window of the identifiability table")
+    ap.add_argument("--window", type=_int_in(2), default=8, help="steps per window of the identifiability table "
+                    "(at least 2: two unknowns per window)")
     args = ap.parse_args(argv)
     try:
-        if args.window < 2:
-            raise TcmrlError(f"--window must be at least 2 steps (two unknowns per window), got {args.window}")
         ds = _Data(args.data)
     except (TcmrlError, OSError) as e:
         print(f"diagnose_humanoid_data: {e}", file=sys.stderr)
