@@ -87,8 +87,9 @@ def trial_row(t: dict, kind: str, evidence: str) -> dict:
                                            or here["state"] == "not started"):  # safe in git at that step
         row.update(state=kept["state"], step=kept["step"], where="committed",
                    left=kept["hours_left"] if kept["hours_left"] is not None else here["hours_left"])
-        if not row["lane_eval"] or (last_lane_eval(inflight) or (-1,))[0] > row["lane_eval"][0]:
-            row["lane_eval"] = last_lane_eval(inflight)
+        kept_eval = last_lane_eval(inflight)
+        if kept_eval and (not row["lane_eval"] or kept_eval[0] > row["lane_eval"][0]):
+            row["lane_eval"] = kept_eval
     elif here["note"].startswith("starts from"):  # --plan shows it partial at its source's step
         row.update(state="starts from", where="here")
     elif here["state"] == "not started" and t.get("start_from"):
