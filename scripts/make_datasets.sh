@@ -21,7 +21,8 @@ ALL="point-robot sparse-point-robot sparse-point-robot-pearl point-robot-wind ch
 # Not in the default list: cheetah-vel-n50-12-15k, the fast schedule's behaviour checkpoints 12k and 15k with the
 # paper's 50 trajectories per checkpoint and task (Appendix H.1; fast keeps 10), in OUT/n50-12-15k/ (session 19);
 # cheetah-vel-n90, the fast schedule with 90 trajectories per checkpoint and task: the paper's 900 per task (18
-# checkpoints x 50), in OUT/n90/ (session 20).
+# checkpoints x 50), in OUT/n90/ (session 20); humanoid-dir-pearl, Humanoid-Dir with the reference code's progress
+# weight (5x ours; docs/families.md), the fast profile (session 35).
 for fam in ${FAMILIES:-$ALL}; do
   case $fam in
     cheetah-vel-n50-12-15k) run cheetah-vel fast "$OUT/n50-12-15k" --set n_traj=50 --set total_steps=15000 \

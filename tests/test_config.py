@@ -134,3 +134,23 @@ def test_a_saved_config_names_a_known_family(tmp_path):
     path.write_text(json.dumps(raw))
     with pytest.raises(ConfigError, match="config field 'family' = '../../etc' is not a family"):
         load_config(str(path))
+
+
+def test_a_reward_variant_trains_with_its_base_familys_config_for_every_method():
+    """``*-pearl`` differs from its base family in the reward only: every method resolves the same config
+    (backbone and method fields), although no method names the variant in its ``family_defaults``."""
+    import dataclasses
+
+    from tcmrl.envs import FAMILIES
+    from tcmrl.methods import METHODS
+
+    variants = {name: spec.paper_name for name, spec in FAMILIES.items() if spec.paper_name}
+    assert variants == {"sparse-point-robot-pearl": "sparse-point-robot", "humanoid-dir-pearl": "humanoid-dir"}
+    for variant, base in variants.items():
+        assert FAMILY_DEFAULTS[variant] == FAMILY_DEFAULTS[base]
+        for method in METHODS:
+            a, b = (dataclasses.asdict(make_train_config(f, method)) for f in (variant, base))
+            assert a.pop("family") == variant and b.pop("family") == base
+            assert a == b, (variant, method)
+    # the base families' own entries still differ, so the comparison can fail
+    assert make_train_config("humanoid-dir", "tcmrl").m.K != make_train_config("cheetah-vel", "tcmrl").m.K

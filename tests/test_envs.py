@@ -17,6 +17,7 @@ EXPECTED = {  # SPEC §1 (humanoid: Gymnasium v5 observation, 348 instead of rlk
     "point-robot-wind": (2, 2, 25, 50, 40), "cheetah-vel": (20, 6, 200, 100, 80),
     "hopper-rand-params": (11, 3, 200, 40, 30), "walker-rand-params": (17, 6, 200, 40, 30),
     "ant-goal": (29, 8, 200, 40, 30), "humanoid-dir": (348, 17, 200, 40, 30),
+    "humanoid-dir-pearl": (348, 17, 200, 40, 30),
 }
 
 
@@ -307,6 +308,24 @@ def test_humanoid_dir_reward_scaling_and_termination():
         if term or trunc:
             break
     assert term and not (1.0 < u.data.qpos[2] < 2.0)
+
+
+def test_humanoid_dir_pearl_weighs_progress_by_the_model_timestep():
+    """The variant's progress term is the base's times dt / timestep (= frame_skip 5); the rest is equal."""
+    envs = {name: get_family(name).make_env(3) for name in ("humanoid-dir", "humanoid-dir-pearl")}
+    actions = np.random.default_rng(1).uniform(-1, 1, (20, 17))
+    steps = {}
+    for name, env in envs.items():
+        env.reset(seed=5)
+        steps[name] = [env.step(a)[1:] for a in actions]
+    u = envs["humanoid-dir-pearl"].unwrapped
+    assert u.dt / u.model.opt.timestep == pytest.approx(5.0)
+    for (r, term, trunc, info), (rp, term_p, trunc_p, info_p) in zip(steps["humanoid-dir"], steps["humanoid-dir-pearl"]):
+        assert (term, trunc) == (term_p, trunc_p)
+        assert info_p["progress"] == pytest.approx(5.0 * info["progress"])
+        assert rp - info_p["progress"] == pytest.approx(r - info["progress"])  # alive, control and impact terms
+    assert any(abs(i["progress"]) > 1e-3 for *_, i in steps["humanoid-dir"])  # the comparison is not 0 = 0
+    assert get_family("humanoid-dir-pearl").task_params(3)["direction"] == get_family("humanoid-dir").task_params(3)["direction"]
 
 
 def test_action_scaling_maps_onto_ctrlrange():

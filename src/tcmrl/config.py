@@ -158,7 +158,8 @@ class TrainConfig:
 
 
 # Per-family defaults of the backbone (SPEC §3; steps from the paper's H.2). A method's own per-family
-# defaults (TCMRL's K, ...) live with the method: ``ContextMethod.family_defaults`` in ``methods/``.
+# defaults (TCMRL's K, ...) live with the method: ``ContextMethod.family_defaults`` in ``methods/``; a
+# reward variant (``*-pearl``) takes its base family's there, and has the same row as its base here.
 FAMILY_DEFAULTS: dict[str, dict] = {
     "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=50_000),
     "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
@@ -169,6 +170,7 @@ FAMILY_DEFAULTS: dict[str, dict] = {
     "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, latent=40, steps=100_000),
     "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, steps=200_000),
     "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
+    "humanoid-dir-pearl": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
 }
 
 # Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may

@@ -118,7 +118,8 @@ _MUJOCO_QUICK = dict(mode="conditioned", total_steps=1_000, random_steps=400, up
 PROFILES: dict[str, dict[str, dict]] = {
     **{f: {"paper": _POINT_PAPER, "quick": _POINT_QUICK, "fast": _POINT_PAPER} for f in POINT_FAMILIES},
     **{f: {"paper": _MUJOCO_PAPER, "fast": _MUJOCO_FAST, "quick": _MUJOCO_QUICK}
-       for f in ("cheetah-vel", "hopper-rand-params", "walker-rand-params", "ant-goal", "humanoid-dir")},
+       for f in ("cheetah-vel", "hopper-rand-params", "walker-rand-params", "ant-goal", "humanoid-dir",
+                 "humanoid-dir-pearl")},
 }
 DEFAULT_PROFILE = {f: ("paper" if f in POINT_FAMILIES else "fast") for f in PROFILES}
 

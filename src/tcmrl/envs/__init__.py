@@ -1,4 +1,5 @@
-"""The eight task families of the paper (SPEC §1), as Gymnasium envs with switchable tasks.
+"""The eight task families of the paper (SPEC §1), as Gymnasium envs with switchable tasks, and two reward
+variants in the reference code's form (``*-pearl``: they report against their base family's paper rows).
 
 >>> fam = get_family("cheetah-vel")
 >>> fam.n_tasks, fam.horizon, fam.obs_dim, fam.act_dim
@@ -90,6 +91,9 @@ FAMILIES: dict[str, FamilySpec] = {s.name: s for s in [
                description="goal on the circle of radius 2"),
     FamilySpec("humanoid-dir", "tcmrl/HumanoidDir-v0", 348, 17, 200, 40, 30, _directions,
                _scalar("direction"), "walking direction (rad)", description="walking direction angle U(0, 2pi)"),
+    FamilySpec("humanoid-dir-pearl", "tcmrl/HumanoidDirPearl-v0", 348, 17, 200, 40, 30, _directions,
+               _scalar("direction"), "walking direction (rad)", paper_name="humanoid-dir",
+               description="Humanoid-Dir with the reference code's progress weight, 5x ours (a variant)"),
 ]}
 
 _ENTRY = {
@@ -102,6 +106,7 @@ _ENTRY = {
     "walker-rand-params": ("tcmrl.envs.mujoco_tasks:WalkerRandParamsEnv", {}),
     "ant-goal": ("tcmrl.envs.mujoco_tasks:AntGoalEnv", {}),
     "humanoid-dir": ("tcmrl.envs.mujoco_tasks:HumanoidDirEnv", {}),
+    "humanoid-dir-pearl": ("tcmrl.envs.mujoco_tasks:HumanoidDirPearlEnv", {}),
 }
 for _name, (_entry, _kw) in _ENTRY.items():
     _spec = FAMILIES[_name]

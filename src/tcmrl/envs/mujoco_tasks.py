@@ -228,13 +228,28 @@ class HumanoidDirEnv(TaskMujocoEnv):
     def _before_step(self):
         return self._com()
 
+    def _progress_seconds(self) -> float:
+        return self.dt  # SPEC §1: progress per second of the step (0.015 s)
+
     def _reward(self, com_before, ctrl):
         theta = self.task["direction"][0]
         direction = np.array([np.cos(theta), np.sin(theta)])
-        progress = 0.25 * direction @ (self._com() - com_before) / self.dt
+        progress = 0.25 * direction @ (self._com() - com_before) / self._progress_seconds()
         impact = min(5e-7 * np.square(self.data.cfrc_ext).sum(), 10.0)
         reward = progress - 0.1 * np.square(ctrl).sum() - impact + 5.0
         return reward, {"progress": progress}
 
     def _terminated(self):
         return not (1.0 < self.data.qpos[2] < 2.0)
+
+
+class HumanoidDirPearlEnv(HumanoidDirEnv):
+    """Humanoid-Dir with the reference code's progress weight (family ``humanoid-dir-pearl``, a variant).
+
+    PEARL's ``HumanoidDirEnv`` (which CSRO's and FOCAL's code reuse) divides the centre-of-mass displacement
+    by the model timestep (0.003 s), not by the step length (5 x 0.003 s): its progress term is 5x ours,
+    1.25 per m/s. Everything else (observation, other reward terms, termination, tasks) is Humanoid-Dir's.
+    """
+
+    def _progress_seconds(self) -> float:
+        return float(self.model.opt.timestep)

@@ -198,8 +198,13 @@ class ContextMethod(nn.Module):
 
     @classmethod
     def resolved_defaults(cls, family: str) -> dict:
-        """The method's overrides for ``family`` (method and TrainConfig fields together)."""
-        return {**cls.defaults, **cls.family_defaults.get(family, {})}
+        """The method's overrides for ``family`` (method and TrainConfig fields together); a reward variant
+        without its own entry takes its base family's (``paper_family``: sparse-point-robot-pearl ->
+        sparse-point-robot)."""
+        from tcmrl.envs import paper_family
+
+        own = cls.family_defaults.get(family, cls.family_defaults.get(paper_family(family), {}))
+        return {**cls.defaults, **own}
 
     @staticmethod
     def min_sequence_length(mcfg) -> int:

@@ -61,9 +61,8 @@ class CSRO(ContextMethod):
     # encoder 3x200 tanh, latent 20 (walker 40: the backbone's family default), FOCAL weight 10
     defaults = dict(enc_hidden=200, enc_layers=3, enc_out="tanh", latent=20, w_dm=10.0, dm_form="code")
     family_defaults = {f: dict(w_club=w) for f, w in (
-        ("point-robot", 25.0), ("sparse-point-robot", 25.0), ("sparse-point-robot-pearl", 25.0),
-        ("point-robot-wind", 25.0), ("cheetah-vel", 10.0), ("hopper-rand-params", 25.0),
-        ("walker-rand-params", 25.0), ("ant-goal", 50.0), ("humanoid-dir", 50.0))}
+        ("point-robot", 25.0), ("sparse-point-robot", 25.0), ("point-robot-wind", 25.0), ("cheetah-vel", 10.0),
+        ("hopper-rand-params", 25.0), ("walker-rand-params", 25.0), ("ant-goal", 50.0), ("humanoid-dir", 50.0))}
     family_defaults["walker-rand-params"]["latent"] = 40
 
     def __init__(self, cfg, obs_dim: int, act_dim: int):

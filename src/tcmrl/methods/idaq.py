@@ -101,7 +101,7 @@ class IDAQ(ContextMethod):
     name, paper_name = "idaq", "IDAQ"
     Config = IDAQConfig
     defaults = dict(enc_hidden=200, enc_layers=3, enc_out="tanh", latent=20, w_dm=10.0, dm_form="code")
-    family_defaults = {"sparse-point-robot": dict(n_cand=20), "sparse-point-robot-pearl": dict(n_cand=20),
+    family_defaults = {"sparse-point-robot": dict(n_cand=20),
                        "point-robot": dict(n_cand=20), "point-robot-wind": dict(n_cand=20),
                        "walker-rand-params": dict(latent=40)}
     variants = {"full": {}, "native": dict(adapt_episodes=10, n_explore=10)}

@@ -244,8 +244,7 @@ class TCMRL(ContextMethod):
     name, paper_name = "tcmrl", "TCMRL"
     Config = TCMRLConfig
     # K per family from the paper's Appendix H.2
-    family_defaults = {"point-robot": dict(K=16), "sparse-point-robot": dict(K=32),
-                       "sparse-point-robot-pearl": dict(K=32), "point-robot-wind": dict(K=32),
+    family_defaults = {"point-robot": dict(K=16), "sparse-point-robot": dict(K=32), "point-robot-wind": dict(K=32),
                        "cheetah-vel": dict(K=32), "hopper-rand-params": dict(K=64), "walker-rand-params": dict(K=8),
                        "ant-goal": dict(K=32), "humanoid-dir": dict(K=4)}
     # Table 3's ablations

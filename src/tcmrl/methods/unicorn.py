@@ -65,7 +65,7 @@ class GaussianDecoder(nn.Module):
 # d / h per family (UNICORN offline_rl_config; BASELINES.md §10) and beta
 _SIZES = {"hopper-rand-params": (40, 128), "walker-rand-params": (32, 128), "humanoid-dir": (32, 128)}
 _BETA = {"point-robot-wind": 1.5, "hopper-rand-params": 1.5, "walker-rand-params": 0.7}
-_FAMILIES = ("point-robot", "sparse-point-robot", "sparse-point-robot-pearl", "point-robot-wind", "cheetah-vel",
+_FAMILIES = ("point-robot", "sparse-point-robot", "point-robot-wind", "cheetah-vel",
              "hopper-rand-params", "walker-rand-params", "ant-goal", "humanoid-dir")
 
 
