@@ -2,7 +2,8 @@
 
 Humanoid-Dir's reward (``tcmrl.envs.mujoco_tasks.HumanoidDirEnv._reward``) is
 ``0.25 d·v_com - 0.1 |a|^2 - min(5e-7 |cfrc_ext|^2, 10) + 5``: only the progress term ``0.25 d·v_com`` names
-the task ``d``, the alive bonus 5 does not. Per behaviour checkpoint of the file, this prints the trajectories'
+the task ``d`` (``humanoid-dir-pearl``: ``1.25 d·v_com``, the reference's weight; both families are read), the
+alive bonus 5 does not. Per behaviour checkpoint of the file, this prints the trajectories'
 mean length and return split into its terms (alive, control, impact from the next observation's ``cfrc_ext``,
 and progress by subtraction, exact), and the progress the same trajectories would earn under the *other* tasks'
 directions (from the torso's x-y velocity in the observation, ``qvel[0:2]``, as a proxy for the centre of mass;
@@ -12,7 +13,7 @@ offline, a context can then only help a policy survive, not walk its task's way.
 
 It then asks whether the file names the direction at all, to a reader who knows the reward's form: per
 trajectory, and per window of ``--window`` consecutive steps (random windows, seeded), the least-squares
-direction ``d`` that explains the exact progress term by the torso velocity (``0.25 d·v``), and its angle's error
+direction ``d`` that explains the exact progress term by the torso velocity (``w d·v``), and its angle's error
 from the task's direction (uniform guessing: a median of 90°). An encoder sees far less than this: it must learn
 the reward's form from the data.
 
@@ -30,7 +31,8 @@ import sys
 
 import numpy as np
 
-ALIVE, PROGRESS, CTRL, IMPACT, IMPACT_MAX = 5.0, 0.25, 0.1, 5e-7, 10.0  # HumanoidDirEnv._reward's constants
+ALIVE, CTRL, IMPACT, IMPACT_MAX = 5.0, 0.1, 5e-7, 10.0  # HumanoidDirEnv._reward's constants
+FAMILIES = ("humanoid-dir", "humanoid-dir-pearl")  # the progress weight per m/s is read from the family's env
 
 
 def decompose(ds) -> dict:
@@ -42,12 +44,13 @@ def decompose(ds) -> dict:
     impact = np.minimum(IMPACT * np.square(ds.cfrc_next).sum(-1), IMPACT_MAX)
     progress = ds.rewards - ALIVE + ctrl + impact
     dirs = np.stack([np.cos(ds.directions), np.sin(ds.directions)], 1)  # (tasks, 2)
-    proxy = PROGRESS * np.einsum("ntk,mk->nm", ds.velocity * mask[..., None], dirs)  # (trajectories, tasks)
+    w = ds.progress_weight
+    proxy = w * np.einsum("ntk,mk->nm", ds.velocity * mask[..., None], dirs)  # (trajectories, tasks)
     own = proxy[np.arange(len(ds.task_id)), ds.task_id]
-    own_step = PROGRESS * np.einsum("ntk,nk->nt", ds.velocity, dirs[ds.task_id])
+    own_step = w * np.einsum("ntk,nk->nt", ds.velocity, dirs[ds.task_id])
     corr = float(np.corrcoef(progress[mask], own_step[mask])[0, 1])  # how well the torso stands in for the COM
     # per step, how far the task-naming term moves between directions, against the reward's own spread
-    spread = float(np.std(PROGRESS * ds.velocity[mask] @ dirs.T, axis=1).mean())
+    spread = float(np.std(w * ds.velocity[mask] @ dirs.T, axis=1).mean())
     m = lambda x: (x * mask).sum(1)  # noqa: E731
     return {"length": ds.lengths.astype(float), "return": m(ds.rewards), "alive": ALIVE * mask.sum(1),
             "ctrl": -m(ctrl), "impact": -m(impact), "progress": m(progress), "proxy_own": own,
@@ -72,7 +75,7 @@ def identifiability(ds, parts: dict, window: int, seed: int = 0) -> list[str]:
     """The direction read back from whole trajectories and from ``window``-step windows (one random window per
     trajectory long enough), as markdown rows."""
     mask = np.arange(ds.rewards.shape[1])[None, :] < ds.lengths[:, None]
-    pv = parts["progress_step"] / PROGRESS
+    pv = parts["progress_step"] / ds.progress_weight
     theta = ds.directions[ds.task_id]
     rows = [("whole trajectories", direction_errors(ds.velocity, pv, mask, theta))]
     ok = np.flatnonzero(ds.lengths >= window)
@@ -101,10 +104,13 @@ class _Data:
             raise TcmrlError(f"{path}: no such dataset file")
         with h5py.File(path, "r") as f:
             self.family = str(f.attrs.get("family", ""))
-            if self.family != "humanoid-dir":
-                raise TcmrlError(f"{path}: field 'family' is {self.family!r}, this script reads humanoid-dir files")
+            if self.family not in FAMILIES:
+                raise TcmrlError(f"{path}: field 'family' is {self.family!r}, this script reads "
+                                 f"{' or '.join(FAMILIES)} files")
             env = get_family(self.family).make_env(0)
             model = env.unwrapped.model
+            # 0.25 per m/s over the step (humanoid-dir), 1.25 over the model timestep (humanoid-dir-pearl)
+            self.progress_weight = 0.25 * env.unwrapped.dt / env.unwrapped._progress_seconds()
             nq, nbody, self.ctrl_range = model.nq, model.nbody, model.actuator_ctrlrange.T.copy()
             env.close()
             t = f["trajectories"]

@@ -1290,7 +1290,8 @@ def test_quickstart_runs_its_four_stages_end_to_end(tmp_path):
         assert os.path.getsize(out / "report" / f) > 0, f
 
 
-def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
+@pytest.mark.parametrize("family,weight", [("humanoid-dir", 0.25), ("humanoid-dir-pearl", 1.25)])
+def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path, family, weight):
     """scripts/diagnose_humanoid_data.py: on an episode of the real env, its progress term (the reward less the
     alive bonus, the scaled control cost and the next observation's impact) equals the env's own
     ``info["progress"]``, and its torso-velocity progress along each task's direction equals a per-step loop over
@@ -1305,10 +1306,10 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     sys.path.insert(0, os.path.join(root, "scripts"))
     try:
-        from diagnose_humanoid_data import decompose, direction_errors
+        from diagnose_humanoid_data import _Data, decompose, direction_errors
     finally:
         sys.path.pop(0)
-    fam = get_family("humanoid-dir")
+    fam = get_family(family)
     dirs = np.array([fam.task_params(i)["direction"][0] for i in range(fam.n_tasks)])
     env, g = fam.make_env(3), np.random.default_rng(0)
     o, _ = env.reset(seed=0)
@@ -1330,15 +1331,16 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
 
     model = env.unwrapped.model
     ds = SimpleNamespace(rewards=z(rew), actions=z(act), lengths=np.array([n]), task_id=np.array([3]),
+                         progress_weight=weight,
                          checkpoint_id=np.array([0]), directions=dirs, ctrl_range=model.actuator_ctrlrange.T.copy(),
                          velocity=z(obs)[..., model.nq - 2:model.nq], cfrc_next=z(nxt)[..., -6 * (model.nbody - 1):])
     parts = decompose(ds)  # the padding (7.0) past the episode's length must not count
     assert parts["progress"][0] == pytest.approx(sum(prog), abs=1e-3) and parts["alive"][0] == 5.0 * n
     assert parts["return"][0] == pytest.approx(sum(rew), rel=1e-5)
-    per_task = [sum(0.25 * (np.cos(t) * v[0] + np.sin(t) * v[1]) for v in vel) for t in dirs]
+    per_task = [sum(weight * (np.cos(t) * v[0] + np.sin(t) * v[1]) for v in vel) for t in dirs]
     assert parts["proxy_own"][0] == pytest.approx(per_task[3], abs=1e-4)
     assert parts["proxy_other"][0] == pytest.approx((sum(per_task) - per_task[3]) / (len(dirs) - 1), abs=1e-4)
-    spread = np.mean([np.std([0.25 * (np.cos(t) * v[0] + np.sin(t) * v[1]) for t in dirs]) for v in vel])
+    spread = np.mean([np.std([weight * (np.cos(t) * v[0] + np.sin(t) * v[1]) for t in dirs]) for v in vel])
     assert parts["direction_spread"] == pytest.approx(spread, rel=1e-4)
 
     # the direction read back by least squares: a loop of np.linalg.lstsq on random rows, and exact when it holds
@@ -1351,8 +1353,9 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path):
         assert direction_errors(v, pv, m, theta)[k] == pytest.approx(want, abs=1e-6)
     exact = np.einsum("ntk,nk->nt", v, np.stack([np.cos(theta), np.sin(theta)], 1))
     assert np.all(direction_errors(v, exact, m, theta) < 1e-4)
-    data = collect("humanoid-dir", "quick", out_dir=str(tmp_path), progress=False, total_steps=60, random_steps=60,
+    data = collect(family, "quick", out_dir=str(tmp_path), progress=False, total_steps=60, random_steps=60,
                    update_after=60, checkpoint_every=60, keep_from=60, keep_to=60, n_traj=1)
+    assert _Data(data).progress_weight == pytest.approx(weight)  # read from the file's family's env
     script = os.path.join(root, "scripts", "diagnose_humanoid_data.py")
     p = subprocess.run([sys.executable, script, data, "--runs", str(tmp_path / "norun")], capture_output=True,
                        text=True)

@@ -320,12 +320,13 @@ def test_humanoid_dir_pearl_weighs_progress_by_the_model_timestep():
         steps[name] = [env.step(a)[1:] for a in actions]
     u = envs["humanoid-dir-pearl"].unwrapped
     assert u.dt / u.model.opt.timestep == pytest.approx(5.0)
-    for (r, term, trunc, info), (rp, term_p, trunc_p, info_p) in zip(steps["humanoid-dir"], steps["humanoid-dir-pearl"]):
+    base, pearl = steps["humanoid-dir"], steps["humanoid-dir-pearl"]
+    for (r, term, trunc, info), (rp, term_p, trunc_p, info_p) in zip(base, pearl):
         assert (term, trunc) == (term_p, trunc_p)
         assert info_p["progress"] == pytest.approx(5.0 * info["progress"])
         assert rp - info_p["progress"] == pytest.approx(r - info["progress"])  # alive, control and impact terms
-    assert any(abs(i["progress"]) > 1e-3 for *_, i in steps["humanoid-dir"])  # the comparison is not 0 = 0
-    assert get_family("humanoid-dir-pearl").task_params(3)["direction"] == get_family("humanoid-dir").task_params(3)["direction"]
+    assert any(abs(i["progress"]) > 1e-3 for *_, i in base)  # the comparison is not 0 = 0
+    assert get_family("humanoid-dir-pearl").task_params(3) == get_family("humanoid-dir").task_params(3)
 
 
 def test_action_scaling_maps_onto_ctrlrange():
