@@ -280,6 +280,49 @@ def test_layernorm_encoder_normalises_each_hidden_layer_before_its_relu(data_fil
     assert not any(isinstance(m, torch.nn.LayerNorm) for m in plain.encoder.modules())
 
 
+def test_input_scaled_encoder_standardises_by_the_training_datas_statistics(data_file, tmp_path):
+    """``enc_input_scale="data"``: the buffers are the mean and std of (obs, act, ctx_rew, next_obs) over the valid
+    steps of the training trajectories (a loop over tasks, trajectories and steps), the encoder applies them
+    before its MLP, they are in its state dict (and come back on resume); the default encoder has no buffers."""
+    tr = Trainer(_cfg(data_file, enc_input_scale="data", checkpoint_every=10, steps=10), str(tmp_path / "sc"))
+    d, rows = tr.data, []
+    per_step = d.packed.reshape(d.n_tasks, d.max_traj, d.horizon, -1)
+    for i in range(d.n_tasks):
+        for j in range(d.counts[i]):
+            for t in range(d.lengths[i, j]):
+                rows.append(np.concatenate([per_step[i, j, t, d.slices[k]] for k in ("obs", "act", "ctx_rew",
+                                                                                     "next_obs")]))
+    rows = np.array(rows, np.float64)
+    enc = tr.encoder
+    np.testing.assert_allclose(enc.in_mean.numpy(), rows.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(enc.in_std.numpy(), rows.std(0), rtol=1e-5, atol=1e-6)
+    assert (enc.in_std != 1).all()  # every feature varies in this data: the comparison is not ones = ones
+    g = torch.Generator().manual_seed(0)
+    o, a, r, o2 = (torch.randn(5, n, generator=g) for n in (d.field_dims()["obs"], d.field_dims()["act"], 1,
+                                                            d.field_dims()["obs"]))
+    with torch.no_grad():
+        want = torch.tanh(enc.net((torch.cat([o, a, r, o2], -1) - enc.in_mean) / enc.in_std))
+        torch.testing.assert_close(enc(o, a, r, o2), want)
+    tr.fit(progress=False)
+    saved = torch.load(tmp_path / "sc" / "checkpoint.pt", weights_only=True)
+
+    def find(st, key):  # the checkpoint's tensor named ``key``, wherever its state dict nests it
+        if isinstance(st, dict):
+            for k, v in st.items():
+                got = v if k == key else find(v, key)
+                if got is not None:
+                    return got
+        return None
+
+    torch.testing.assert_close(find(saved, "in_std"), enc.in_std)
+    again = Trainer(_cfg(data_file, enc_input_scale="data", checkpoint_every=10, steps=20), str(tmp_path / "sc"),
+                    resume=True)
+    assert again.step == 10
+    torch.testing.assert_close(again.encoder.in_mean, enc.in_mean)
+    plain = Trainer(_cfg(data_file), str(tmp_path / "plain")).encoder
+    assert not plain.input_scale and not any(k.startswith("in_") for k in plain.state_dict())
+
+
 def test_preact_penalty_is_the_masked_mean_square_of_the_pre_tanh_outputs(data_file, tmp_path):
     """``enc_preact_reg`` = w adds w * mean u^2 over the real context transitions of the batch (u: the encoder's
     output before tanh) to the encoder's loss: the logged value against a loop over sequences and transitions of

@@ -26,6 +26,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "enc_noise": ("none", "learned_var"),
     "backbone": ("brac_sac", "td3bc", "context_only"),
     "enc_norm": ("none", "layernorm"),
+    "enc_input_scale": ("none", "data"),
     "dual_batches": ("same", "fresh"),
 }
 
@@ -68,6 +69,11 @@ class TrainConfig:
     # the last hidden features' scale fixed (Ant-Goal TCMRL's grew to norm ~46 with one common direction, which
     # drove 17 of 20 tanh units to one sign for every task; docs/results.md session 26). "none": the lineage's MLP
     enc_norm: str = "none"
+    # "data": the encoder's input (s, a, r, s') is standardised per feature by the training data's mean and std,
+    # fixed at the start of training and saved with the encoder. Humanoid-Dir's observation holds contact and
+    # actuator forces of std up to ~300 beside a reward of std 0.6 that alone names the task (docs/data.md);
+    # "none": raw inputs, as the lineage
+    enc_input_scale: str = "none"
     # weight of a penalty mean(u^2) on the encoder's pre-activation outputs u (before tanh) over the context
     # transitions of the batch, as policy_reg does for the policy's pre-tanh mean: its gradient does not vanish
     # where tanh saturates, so a unit stuck at one sign for every task is pulled back (0: off, the lineage)

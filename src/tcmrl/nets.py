@@ -142,12 +142,14 @@ class ContextEncoder(nn.Module):
     "linear" leaves it free; "l2" puts it on the unit sphere (CORRO). ``noise="learned_var"`` (UNICORN,
     BASELINES.md E1): with a ``generator``, c^t = out(mu + sigma * eps), sigma^2 = clamp(exp(l), 0.1, 10),
     one learned l per latent dim (init 0); without one (contexts for acting), eps = 0. ``norm="layernorm"``:
-    a LayerNorm before each hidden ReLU (``TrainConfig.enc_norm``). Sets of transitions are aggregated by the
-    method (``ContextMethod.aggregate``; ``tcmrl.context``).
+    a LayerNorm before each hidden ReLU (``TrainConfig.enc_norm``). ``input_scale=True``
+    (``TrainConfig.enc_input_scale="data"``): h^t is standardised by fixed per-feature buffers ``in_mean`` and
+    ``in_std`` (set by ``set_input_stats`` from the training data; saved in the state dict). Sets of transitions
+    are aggregated by the method (``ContextMethod.aggregate``; ``tcmrl.context``).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, latent: int, hidden: int, n_hidden: int, out: str = "tanh",
-                 noise: str = "none", norm: str = "none"):
+                 noise: str = "none", norm: str = "none", input_scale: bool = False):
         super().__init__()
         if out not in ("tanh", "linear", "l2"):
             raise ValueError(f"encoder output must be 'tanh', 'linear' or 'l2', got {out!r}")
@@ -158,6 +160,10 @@ class ContextEncoder(nn.Module):
         self.out, self.noise = out, noise
         self.keep_preact, self.preact = False, None  # (TrainConfig.enc_preact_reg: the trainer reads u here)
         self.net = mlp(2 * obs_dim + act_dim + 1, latent, hidden, n_hidden, layer_norm=norm == "layernorm")
+        self.input_scale = input_scale
+        if input_scale:  # buffers only when on: the state dicts of runs without it stay as they were
+            self.register_buffer("in_mean", torch.zeros(2 * obs_dim + act_dim + 1))
+            self.register_buffer("in_std", torch.ones(2 * obs_dim + act_dim + 1))
         if noise == "learned_var":
             self.log_var = nn.Parameter(torch.zeros(latent))
 
@@ -168,13 +174,19 @@ class ContextEncoder(nn.Module):
     @classmethod
     def from_config(cls, cfg, obs_dim: int, act_dim: int) -> ContextEncoder:
         return cls(obs_dim, act_dim, cfg.latent, cfg.enc_hidden or cfg.hidden, cfg.enc_layers or cfg.n_hidden,
-                   cfg.enc_out, cfg.enc_noise, cfg.enc_norm)
+                   cfg.enc_out, cfg.enc_noise, cfg.enc_norm, getattr(cfg, "enc_input_scale", "none") == "data")
+
+    def set_input_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """The fixed standardisation of h^t = (s, a, r, s'); a feature of std below 1e-6 is only centred."""
+        self.in_mean.copy_(mean)
+        self.in_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
 
     def variance(self) -> torch.Tensor:
         return self.log_var.exp().clamp(0.1, 10.0)
 
     def forward(self, obs, act, rew, next_obs, generator: torch.Generator | None = None) -> torch.Tensor:
-        c = self.net(torch.cat([obs, act, rew, next_obs], -1))
+        h = torch.cat([obs, act, rew, next_obs], -1)
+        c = self.net((h - self.in_mean) / self.in_std if self.input_scale else h)
         if self.noise == "learned_var" and generator is not None:
             c = c + self.variance().sqrt() * torch.randn(c.shape, generator=generator, device=c.device)
         if self.keep_preact:

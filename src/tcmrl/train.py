@@ -198,6 +198,9 @@ class Trainer:
         self.agent = agent if agent is not None else Agent.build(cfg, ds.obs_dim, ds.act_dim, self.device)
         self.encoder, self.ac, self.method = self.agent.encoder, self.agent.ac, self.agent.method
         self.encoder.keep_preact = cfg.enc_preact_reg > 0
+        if self.encoder.input_scale and agent is None:  # a resumed run's buffers come back with its checkpoint
+            self.encoder.set_input_stats(*(torch.as_tensor(x, dtype=torch.float32, device=self.device)
+                                           for x in self.data.context_input_stats()))
         # fused Adam: one kernel per optimiser step instead of ~8 small ops per parameter tensor (~10% of a
         # point-robot step on 2 cores, measured), and none of torch.optim's import cost (tcmrl/optim.py)
         self.opt = Adam([*self.encoder.parameters(), *self.method.main_parameters(), *self.ac.rl_parameters()],

@@ -79,6 +79,16 @@ class TaskData:
                                  max_traj=m, device=torch.device("cpu"), _packed_dev=None))
         return parts[0], parts[1]
 
+    def context_input_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per-feature mean and std of the context encoder's input (obs, act, ctx_rew, next_obs), over every valid
+        step of every stored trajectory (a task's repeated rows counted once)."""
+        steps = np.arange(self.horizon)[None, None, :] < self.lengths[:, :, None]
+        steps &= (np.arange(self.max_traj)[None, :] < self.counts[:, None])[:, :, None]
+        rows = self.packed[steps.reshape(-1)]
+        x = np.concatenate([rows[:, self.slices[k]] for k in ("obs", "act", "ctx_rew", "next_obs")], 1)
+        x = x.astype(np.float64)
+        return x.mean(0), x.std(0)
+
     @property
     def n_tasks(self) -> int:
         return len(self.task_ids)
