@@ -174,7 +174,7 @@ class ContextEncoder(nn.Module):
     @classmethod
     def from_config(cls, cfg, obs_dim: int, act_dim: int) -> ContextEncoder:
         return cls(obs_dim, act_dim, cfg.latent, cfg.enc_hidden or cfg.hidden, cfg.enc_layers or cfg.n_hidden,
-                   cfg.enc_out, cfg.enc_noise, cfg.enc_norm, getattr(cfg, "enc_input_scale", "none") == "data")
+                   cfg.enc_out, cfg.enc_noise, cfg.enc_norm, cfg.enc_input_scale == "data")
 
     def set_input_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """The fixed standardisation of h^t = (s, a, r, s'); a feature of std below 1e-6 is only centred."""

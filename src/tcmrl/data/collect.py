@@ -30,7 +30,7 @@ import torch
 
 from tcmrl.data import storage
 from tcmrl.data.behaviour import BehaviourSAC, TaskReplay
-from tcmrl.envs import get_family
+from tcmrl.envs import FAMILIES, get_family
 from tcmrl.envs.base import RAND_FIELDS
 from tcmrl.errors import ConfigError, DataError
 from tcmrl.files import RunLock, atomic_open, atomic_path, ensure_dir
@@ -118,8 +118,7 @@ _MUJOCO_QUICK = dict(mode="conditioned", total_steps=1_000, random_steps=400, up
 PROFILES: dict[str, dict[str, dict]] = {
     **{f: {"paper": _POINT_PAPER, "quick": _POINT_QUICK, "fast": _POINT_PAPER} for f in POINT_FAMILIES},
     **{f: {"paper": _MUJOCO_PAPER, "fast": _MUJOCO_FAST, "quick": _MUJOCO_QUICK}
-       for f in ("cheetah-vel", "hopper-rand-params", "walker-rand-params", "ant-goal", "humanoid-dir",
-                 "humanoid-dir-pearl")},
+       for f in FAMILIES if f not in POINT_FAMILIES},  # every MuJoCo family, its reward variants included
 }
 DEFAULT_PROFILE = {f: ("paper" if f in POINT_FAMILIES else "fast") for f in PROFILES}
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
+from tcmrl.context import FIELDS as ENCODER_INPUTS
 from tcmrl.data.storage import Dataset
 
 FIELDS = ("obs", "act", "rew", "ctx_rew", "next_obs", "term")
@@ -85,7 +86,7 @@ class TaskData:
         steps = np.arange(self.horizon)[None, None, :] < self.lengths[:, :, None]
         steps &= (np.arange(self.max_traj)[None, :] < self.counts[:, None])[:, :, None]
         rows = self.packed[steps.reshape(-1)]
-        x = np.concatenate([rows[:, self.slices[k]] for k in ("obs", "act", "ctx_rew", "next_obs")], 1)
+        x = np.concatenate([rows[:, self.slices[k]] for k in ENCODER_INPUTS], 1)
         x = x.astype(np.float64)
         return x.mean(0), x.std(0)
 
