@@ -7,7 +7,9 @@ For a few meta-batches of the run's own sampler:
   saturation), averaged over the live units and over the constant ones (spread < 1% of the widest);
 - L_Cm's target against the context distance (Eq. 9 asks d_Cm^2 = ||c_i - c_j||^2): their means over the
   method's own pairs, by same-task pairs and different-task pairs, and the share of different-task pairs whose
-  d_Cm is below the distance (there L_Cm pulls the two contexts together);
+  d_Cm is below the distance (there L_Cm pulls the two contexts together); and d_Cm's two terms apart, the reward
+  estimates' |r̂_i - r̂_j| and the state estimates' ||ŝ_i - ŝ_j||, by same-task and different-task pairs (a term
+  whose different-task mean is no larger than its same-task mean carries no task into the target);
 - the Adam step of the encoder's output layer, |m_hat / sqrt(v_hat)| per row, live against constant units;
 - the last hidden layer's ReLU features (the output layer's input): their mean norm, the share of units that
   are 0 for every transition of the batches, and the cosine of the output rows to the mean feature.
@@ -73,6 +75,14 @@ def trainer_at(run: str, cfg, checkpoint: str, changed: bool = False) -> Trainer
         return Trainer(cfg, tmp, resume=True, read_only=True)
 
 
+def cm_terms(method, c_i, c_j, obs, act):
+    """d_Cm's reward and state terms apart, (P,) each: ``characteristic_metric``'s sum (L2 state norm) is
+    their sum."""
+    x = [torch.cat([obs, act, c[:, None, :].expand(*obs.shape[:2], c.shape[-1])], -1) for c in (c_i, c_j)]
+    d_r = (method.r_est(x[0]) - method.r_est(x[1])).squeeze(-1).abs().mean(-1)
+    return d_r, (method.s_est(x[0]) - method.s_est(x[1])).norm(dim=-1).mean(-1)
+
+
 def report(tr, a) -> None:
     out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
     cap, feats = {}, []
@@ -96,7 +106,8 @@ def report(tr, a) -> None:
             kt = torch.as_tensor(k, device=c.device)
             d_cm, d_l1 = (characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
                                                 rl["act"][kt, :n], norm) for norm in ("l2", "l1"))
-            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J), d_l1))
+            d_r, d_s = cm_terms(tr.method, c[i], c[j], rl["obs"][kt, :n], rl["act"][kt, :n])
+            cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J), d_l1, d_r, d_s))
     tr.method.cfg = base
     u_all = torch.cat([u for _, u in grads["sum"]])
     spread = torch.tanh(u_all).std(0)
@@ -111,12 +122,15 @@ def report(tr, a) -> None:
         print(f"  {name:6s} |g| / |g_sum| {float(g.norm() / ref):.3f}; outward push: live units "
               f"{float(push[live].mean()):+.3f}"
               + (f", constant units {float(push[~live].mean()):+.3f}" if (~live).any() else ""))
-    d_cm, d, same, d_l1 = (torch.cat(x) for x in zip(*cm))
+    d_cm, d, same, d_l1, d_r, d_s = (torch.cat(x) for x in zip(*cm))
     print(f"  L_Cm pairs: same task d_Cm {float(d_cm[same].mean()):.3f} vs ||c_i - c_j|| {float(d[same].mean()):.3f}; "
           f"different tasks d_Cm {float(d_cm[~same].mean()):.3f} vs {float(d[~same].mean()):.3f}, correlation "
           f"{float(np.corrcoef(d_cm[~same].cpu(), d[~same].cpu())[0, 1]):.3f}, d_Cm below the distance in "
           f"{float((d_cm[~same] < d[~same]).double().mean()):.3f} of them; with the state term in L1 (Eq. 7 names "
           f"no norm): different tasks {float(d_l1[~same].mean()):.3f}")
+    print(f"  d_Cm's terms, same task / different tasks: reward |r̂_i - r̂_j| {float(d_r[same].mean()):.4f} / "
+          f"{float(d_r[~same].mean()):.4f}, state ||ŝ_i - ŝ_j|| {float(d_s[same].mean()):.4f} / "
+          f"{float(d_s[~same].mean()):.4f}")
     w = out_layer.weight
     st = tr.opt.state.get(next(i for i, q in enumerate(tr.opt.params) if q is w))
     if st is not None:
