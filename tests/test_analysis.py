@@ -191,7 +191,7 @@ def test_context_terms_split_d_cm_into_its_reward_and_state_terms():
         r_est, s_est = mlp(o + a + z, 1, 16, 2), mlp(o + a + z, o, 16, 2)
 
     c_i, c_j, obs, act = torch.randn(P, z), torch.randn(P, z), torch.randn(P, n, o), torch.randn(P, n, a)
-    d_r, d_s = mod.cm_terms(M, c_i, c_j, obs, act)
+    d_r, d_s = (x.detach() for x in mod.cm_terms(M, c_i, c_j, obs, act))
     with torch.no_grad():
         loop = [[[float(x) for x in (M.r_est(torch.cat([obs[p, t], act[p, t], c]))[0] for c in (c_i[p], c_j[p]))]
                  + [M.s_est(torch.cat([obs[p, t], act[p, t], c])) for c in (c_i[p], c_j[p])] for t in range(n)]
