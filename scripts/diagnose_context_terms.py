@@ -75,14 +75,6 @@ def trainer_at(run: str, cfg, checkpoint: str, changed: bool = False) -> Trainer
         return Trainer(cfg, tmp, resume=True, read_only=True)
 
 
-def cm_terms(method, c_i, c_j, obs, act):
-    """d_Cm's reward and state terms apart, (P,) each: ``characteristic_metric``'s sum (L2 state norm) is
-    their sum."""
-    x = [torch.cat([obs, act, c[:, None, :].expand(*obs.shape[:2], c.shape[-1])], -1) for c in (c_i, c_j)]
-    d_r = (method.r_est(x[0]) - method.r_est(x[1])).squeeze(-1).abs().mean(-1)
-    return d_r, (method.s_est(x[0]) - method.s_est(x[1])).norm(dim=-1).mean(-1)
-
-
 def report(tr, a) -> None:
     out_layer = [m for m in tr.encoder.modules() if isinstance(m, torch.nn.Linear)][-1]
     cap, feats = {}, []
@@ -106,7 +98,8 @@ def report(tr, a) -> None:
             kt = torch.as_tensor(k, device=c.device)
             d_cm, d_l1 = (characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
                                                 rl["act"][kt, :n], norm) for norm in ("l2", "l1"))
-            d_r, d_s = cm_terms(tr.method, c[i], c[j], rl["obs"][kt, :n], rl["act"][kt, :n])
+            d_r, d_s = characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
+                                             rl["act"][kt, :n], "l2", terms=True)
             cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J), d_l1, d_r, d_s))
     tr.method.cfg = base
     u_all = torch.cat([u for _, u in grads["sum"]])

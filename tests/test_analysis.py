@@ -164,45 +164,12 @@ def test_context_diagnostic_scripts_read_a_checkpoint_as_evaluate_does(tiny_swee
     for t in ("L_r", "L_s", "L_Dm", "L_Cm", "L_For", "L_Back", "L_Inv"):
         assert f"  {t:6s} |g| / |g_sum| " in terms
     assert "  last hidden features: mean norm " in terms
+    assert "  d_Cm's terms, same task / different tasks: reward |r̂_i - r̂_j| " in terms
     kept = os.path.join(os.path.dirname(run), "kept-copy.pt")  # a checkpoint outside the run (as checkpoints/)
     shutil.copy(os.path.join(run, "checkpoint.pt"), kept)
     assert script("diagnose_context_terms.py", "--checkpoint", kept) == terms  # the same state, the same read
     err = script("diagnose_context_terms.py", "--checkpoint", kept + ".missing", rc=2)
     assert err.count("\n") == 1 and "no such checkpoint" in err
-
-
-def test_context_terms_split_d_cm_into_its_reward_and_state_terms():
-    """scripts/diagnose_context_terms.py's ``cm_terms``: per pair, the mean over anchors of |r̂_i - r̂_j| and of
-    ||ŝ_i - ŝ_j||_2 (a loop over pairs and anchors), whose sum is ``characteristic_metric`` with the L2 norm."""
-    import importlib.util
-
-    from tcmrl.methods.tcmrl import characteristic_metric
-    from tcmrl.nets import mlp
-
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "scripts",
-                        "diagnose_context_terms.py")
-    spec = importlib.util.spec_from_file_location("diagnose_context_terms", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    torch.manual_seed(0)
-    P, n, o, a, z = 5, 7, 4, 2, 3
-
-    class M:
-        r_est, s_est = mlp(o + a + z, 1, 16, 2), mlp(o + a + z, o, 16, 2)
-
-    c_i, c_j, obs, act = torch.randn(P, z), torch.randn(P, z), torch.randn(P, n, o), torch.randn(P, n, a)
-    d_r, d_s = (x.detach() for x in mod.cm_terms(M, c_i, c_j, obs, act))
-    with torch.no_grad():
-        loop = [[[float(x) for x in (M.r_est(torch.cat([obs[p, t], act[p, t], c]))[0] for c in (c_i[p], c_j[p]))]
-                 + [M.s_est(torch.cat([obs[p, t], act[p, t], c])) for c in (c_i[p], c_j[p])] for t in range(n)]
-                for p in range(P)]
-    for p in range(P):
-        r = [abs(ri - rj) for ri, rj, _, _ in loop[p]]
-        s = [float((si - sj).norm()) for _, _, si, sj in loop[p]]
-        assert float(d_r[p]) == pytest.approx(np.mean(r), rel=1e-5)
-        assert float(d_s[p]) == pytest.approx(np.mean(s), rel=1e-5)
-    whole = characteristic_metric(M.r_est, M.s_est, c_i, c_j, obs, act, "l2")
-    torch.testing.assert_close(d_r + d_s, whole)
 
 
 def test_sweep_local_and_report(tiny_sweep):

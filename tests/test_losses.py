@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from tcmrl.methods.focal import distance_metric_loss, focal_code_loss
-from tcmrl.methods.tcmrl import characteristic_metric_loss, cyclic_losses, draw_cm_triples, estimator_losses
+from tcmrl.methods.tcmrl import (
+    characteristic_metric,
+    characteristic_metric_loss,
+    cyclic_losses,
+    draw_cm_triples,
+    estimator_losses,
+)
 from tcmrl.nets import mlp
 
 
@@ -136,6 +142,28 @@ def test_estimator_losses_match_loop():
 
 
 # -- L_Cm (Eq. 5-9) ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("state_norm", ["l2", "l1"])
+def test_characteristic_metric_terms_are_its_reward_and_state_terms_apart(state_norm):
+    """``terms=True``: per pair, the mean over anchors of |r̂_i - r̂_j| and of the state norm of ŝ_i - ŝ_j (a loop
+    over pairs and anchors), whose sum is d_Cm itself (scripts/diagnose_context_terms.py reads them apart)."""
+    g = torch.Generator().manual_seed(3)
+    P, n, o, a, z = 5, 7, 4, 2, 3
+    r_est, s_est = mlp(o + a + z, 1, 16, 2), mlp(o + a + z, o, 16, 2)
+    c_i, c_j = torch.randn(P, z, generator=g), torch.randn(P, z, generator=g)
+    obs, act = torch.randn(P, n, o, generator=g), torch.randn(P, n, a, generator=g)
+    with torch.no_grad():
+        d_r, d_s = characteristic_metric(r_est, s_est, c_i, c_j, obs, act, state_norm, terms=True)
+        whole = characteristic_metric(r_est, s_est, c_i, c_j, obs, act, state_norm)
+        for p in range(P):
+            x = [[torch.cat([obs[p, t], act[p, t], c]) for c in (c_i[p], c_j[p])] for t in range(n)]
+            r = [float((r_est(xi) - r_est(xj)).abs()[0]) for xi, xj in x]
+            ds = [s_est(xi) - s_est(xj) for xi, xj in x]
+            s = [float(d.norm() if state_norm == "l2" else d.abs().sum()) for d in ds]
+            assert float(d_r[p]) == pytest.approx(np.mean(r), rel=1e-9)
+            assert float(d_s[p]) == pytest.approx(np.mean(s), rel=1e-9)
+    torch.testing.assert_close(d_r + d_s, whole)
 
 
 @pytest.mark.parametrize("detach,state_norm,form", [(True, "l2", "squared"), (False, "l2", "squared"),

@@ -94,10 +94,13 @@ def draw_cm_triples(n_tasks: int, per_task: int, n_pairs: int, rng: np.random.Ge
     return ta * J + ja, tb * J + jb, tk, realised
 
 
-def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm: str = "l2") -> torch.Tensor:
-    """d_Cm for each pair: (P,) from contexts (P, z) and anchor transitions (P, n, .).
+def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_norm: str = "l2",
+                          terms: bool = False):
+    """d_Cm for each pair (Eq. 5-7): (P,) from contexts (P, z) and anchor transitions (P, n, .).
 
     ``state_norm``: the norm of the state estimates' difference, "l2" (SPEC §4) or "l1" (Eq. 7 names none).
+    ``terms``: return the reward and state terms apart, ((P,), (P,)), whose sum is d_Cm (to diagnose which one
+    carries the task: scripts/diagnose_context_terms.py).
     """
     n = anchor_obs.shape[1]
     c = torch.stack([c_i, c_j])[:, :, None, :].expand(2, c_i.shape[0], n, c_i.shape[-1])
@@ -107,7 +110,10 @@ def characteristic_metric(r_est, s_est, c_i, c_j, anchor_obs, anchor_act, state_
     s = s_est(x)  # the s + delta offset cancels in the difference
     ds = s[0] - s[1]
     ds = ds.norm(dim=-1) if state_norm == "l2" else ds.abs().sum(-1)  # norm(): bit for bit as before the option
-    return ((r[0] - r[1]).abs() + ds).mean(-1)
+    dr = (r[0] - r[1]).abs()
+    if terms:
+        return dr.mean(-1), ds.mean(-1)
+    return (dr + ds).mean(-1)  # one mean of the sum: bit for bit as before ``terms``
 
 
 def characteristic_metric_loss(r_est, s_est, c, i, j, anchor_obs, anchor_act, detach_target: bool = True,
