@@ -18,9 +18,9 @@ this script looks in all three, the way ``tcmrl sweep --plan`` looks at one (``t
 - ``starts from N`` (a ``start_from`` trial whose source checkpoint exists), ``not started``, ``failed``,
   ``other data`` (as ``--plan`` says them).
 
-    python scripts/evidence_status.py                       # the grids of grids/queue-next.txt
-    python scripts/evidence_status.py --queue logs/queue.txt
-    python scripts/evidence_status.py grids/humanoid-v2-s1-tcmrl.json ...   # these grids only (kind not known)
+    .venv/bin/python scripts/evidence_status.py  # the grids of grids/queue-next.txt
+    .venv/bin/python scripts/evidence_status.py --queue logs/queue.txt
+    .venv/bin/python scripts/evidence_status.py grids/humanoid-v2-s1-tcmrl.json ...  # these grids only (kind not known)
 
 Exit status 2 with one line for a missing or unreadable queue or grid file.
 """
