@@ -209,7 +209,11 @@ def main(argv: list[str] | None = None) -> int:
                                                  for n, k in queue_grids(args.queue)]
         rows, seen = [], set()
         for path, kind in named:
-            for t in trials(load_grid(path)):
+            try:
+                grid = load_grid(path)
+            except TcmrlError as e:  # a queue's line names the grid: say which queue, so its line can be mended
+                raise TcmrlError(str(e) if args.grids else f"{args.queue} names {e}") from None
+            for t in trials(grid):
                 if t["run"] not in seen:
                     seen.add(t["run"])
                     rows.append(trial_row(t, kind, args.evidence))

@@ -1265,6 +1265,9 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     assert mod.queue_grids(str(queue)) == [("g1", "AVX512"), ("g2", "AVX512"), ("g3", "AVX2"), ("g4", "")]
     bad = subprocess.run([sys.executable, path, "--queue", str(tmp_path / "none.txt")], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.txt" in bad.stderr
+    stray = subprocess.run([sys.executable, path, "--queue", str(queue)], capture_output=True, text=True, cwd=tmp_path)
+    assert stray.returncode == 2 and stray.stderr.count("\n") == 1
+    assert f"{queue} names grids/g1.json: cannot read the grid file" in stray.stderr
 
 
 def test_quickstart_runs_its_four_stages_end_to_end(tmp_path):
