@@ -96,10 +96,11 @@ def report(tr, a) -> None:
             i, j, k, case = draw_cm_triples(B, J, B * J, np.random.default_rng(b_i))
             n = min(base.cm_anchor, rl["obs"].shape[1])
             kt = torch.as_tensor(k, device=c.device)
-            d_cm, d_l1 = (characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
-                                                rl["act"][kt, :n], norm) for norm in ("l2", "l1"))
-            d_r, d_s = characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j], rl["obs"][kt, :n],
-                                             rl["act"][kt, :n], "l2", terms=True)
+            # d_Cm = reward term + state term; the reward term does not depend on the state norm
+            (d_r, d_s), (_, d_s1) = (characteristic_metric(tr.method.r_est, tr.method.s_est, c[i], c[j],
+                                                           rl["obs"][kt, :n], rl["act"][kt, :n], norm, terms=True)
+                                     for norm in ("l2", "l1"))
+            d_cm, d_l1 = d_r + d_s, d_r + d_s1
             cm.append((d_cm, (c[i] - c[j]).norm(dim=-1), torch.as_tensor(i // J == j // J), d_l1, d_r, d_s))
     tr.method.cfg = base
     u_all = torch.cat([u for _, u in grads["sum"]])
