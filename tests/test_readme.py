@@ -35,7 +35,7 @@ def number(cell: str) -> float:
 def seeds_of(cell: str) -> list[int]:
     """'3 × 10k' -> seeds 0-2; '2 × 10k (seeds 1-2)' -> 1, 2; '1 × 20k (seed 1)' -> 1."""
     n = int(cell.split("×")[0])
-    m = re.search(r"\(seeds? (\d+)(?:-(\d+))?\)", cell)
+    m = re.search(r"\(seeds? (\d+)(?:-(\d+))?[,)]", cell)
     seeds = list(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1)) if m else list(range(n))
     assert len(seeds) == n, f"README row {cell!r}: {n} seeds named as {seeds}"
     return seeds
@@ -46,12 +46,14 @@ def test_readme_evidence_table_is_the_archived_evidence():
     for family_cell, seeds_cell, tcmrl_cell, focal_cell, paper_cell, random_cell, data_cell in readme_rows():
         family = re.search(r"docs/report-(.+?)(?:-v2|-ablation)", family_cell).group(1)
         seeds, steps = seeds_of(seeds_cell), int(seeds_cell.split("×")[1].split("k")[0]) * 1000
+        root = re.search(r"evidence/([\w.-]+)", seeds_cell)  # a row may name its root: "(seed 2, evidence/v2-40k)"
+        root = root.group(1) if root else "v2"
         records = []
         for method, variant, cell in (("tcmrl", "full", tcmrl_cell), ("focal", "full", focal_cell),
                                       ("tcmrl", "no-cycl", tcmrl_cell.split("no L_Cycl")[-1])):
             if variant == "no-cycl" and "no L_Cycl" not in tcmrl_cell:
                 continue
-            runs = load_runs([os.path.join(ROOT, "evidence", "v2", family, f"{method}-{variant}", f"seed{s}")
+            runs = load_runs([os.path.join(ROOT, "evidence", root, family, f"{method}-{variant}", f"seed{s}")
                               for s in seeds])
             assert {r["res"]["step"] for r in runs} == {steps}, f"{family} {method}-{variant}: not {steps} steps"
             mean = np.mean([r["res"]["ood"]["return"] for r in runs])
@@ -70,7 +72,7 @@ def test_readme_table_reader_reads_what_it_should():
     assert number("−5.65 ± 0.41 (no L_Cycl −8.52 ± 1.93)") == -5.65
     assert number("264.49") == 264.49
     assert seeds_of("3 × 10k") == [0, 1, 2] and seeds_of("2 × 10k (seeds 1-2)") == [1, 2]
-    assert seeds_of("1 × 20k (seed 1)") == [1]
+    assert seeds_of("1 × 20k (seed 1)") == [1] and seeds_of("1 × 40k (seed 2, evidence/v2-40k)") == [2]
     with pytest.raises(AssertionError):
         seeds_of("2 × 10k (seed 1)")
     assert len(readme_rows()) == 6
