@@ -827,8 +827,9 @@ def test_returns_relative_to_the_data_each_side_learnt_from(tmp_path):
 
 
 def test_table2_gives_runs_on_other_data_a_row_each(tmp_path):
-    """Runs of one method on another dataset content or another part of one file are other experiments: Table 2
-    shows each with its own mean (not pooled as seeds), and one content with several seeds stays one row."""
+    """Runs of one method on another dataset content, another part of one file or after another number of steps
+    are other experiments: Table 2 shows each with its own mean (not pooled as seeds), and one content with several
+    seeds stays one row."""
     from tcmrl.analysis.report import ReportContext, table2_returns_section
     from tcmrl.config import make_train_config
 
@@ -859,6 +860,18 @@ def test_table2_gives_runs_on_other_data_a_row_each(tmp_path):
                                               out_dir=str(tmp_path)))
     assert {ln.split(" | ")[1] for ln in md if ln.startswith("| cheetah-vel | tcmrl")} == {
         "tcmrl [datasets/cheetah-vel-fast.h5]", "tcmrl [n50/cheetah-vel-fast.h5]"}
+    longer = run(2, -110.0, "aa" * 32)  # the paper's budget beside 10k runs: another experiment, not a seed
+    longer["res"]["step"] = 40000
+    md = table2_returns_section(ReportContext(runs=[*same, longer], main={("cheetah-vel", "tcmrl"): [*same, longer]},
+                                              out_dir=str(tmp_path)))
+    rows = {ln.split(" | ")[1]: ln.split(" | ")[2:5] for ln in md if ln.startswith("| cheetah-vel | tcmrl")}
+    assert rows == {"tcmrl [10000 steps]": ["2", "10000", "-160.00 ± 127.06 (2 seeds)"],
+                    "tcmrl [40000 steps]": ["1", "40000", "-110.00 (1 seed)"]}
+    md = table2_returns_section(ReportContext(runs=[same[0], other, longer], out_dir=str(tmp_path),
+                                              main={("cheetah-vel", "tcmrl"): [same[0], other, longer]}))
+    assert {ln.split(" | ")[1] for ln in md if ln.startswith("| cheetah-vel | tcmrl")} == {
+        "tcmrl [datasets/cheetah-vel-fast.h5, 10000 steps]", "tcmrl [datasets/cheetah-vel-fast.h5, 40000 steps]",
+        "tcmrl [n50/cheetah-vel-fast.h5, 10000 steps]"}
 
 
 def test_table1_beside_the_paper_orders_every_measured_method():

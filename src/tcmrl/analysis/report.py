@@ -367,8 +367,8 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
         if why:  # the method cannot be run faithfully here: say why instead of printing a number
             md.append(f"| {family} | {method} | {len(rs)} | | n/a: {why} | {pf(p_ood)} | n/a | {pf(p_id)} | | |")
             continue
-        by_data = _by_data(rs)
-        if len(by_data) > 1:  # runs on other data are other experiments, not seeds: a row each
+        by_data = _by_condition(rs)
+        if len(by_data) > 1:  # runs on other data or trained for other budgets are other experiments: a row each
             split_by_data = True
             for label, rd in by_data:
                 md.append(_table2_row(family, f"{method} [{label}]", rd, p_ood, p_id, rows))
@@ -387,7 +387,8 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
     md += _difference_notes(main)
     if split_by_data:
         md += ["- A method's runs on other data (another dataset content, checkpoint range or trajectories per "
-               "checkpoint) have a row each here, labelled [file, part kept]; the tables below pool them."]
+               "checkpoint) or meta-tested after another number of training steps have a row each here, labelled "
+               "[file, part kept] or [N steps]; the tables below pool them."]
     n_seeds = sorted({len(r["res"].get("eval_seeds", [0])) for rs in main.values() for r in rs})
     md += ["", f"A run's return is the mean over {' or '.join(map(str, n_seeds))} evaluation seed(s) "
            "(`tcmrl evaluate --eval-seeds`)" + ("; the runs differ in this, so compare them with care."
@@ -750,6 +751,20 @@ def _by_data(rs: list[dict]) -> list[tuple[str, list[dict]]]:
         name = shown[(content, ck)]
         tag = f", content {str(content)[:8]}" if names[(name, ck)] > 1 else ""
         out.append((name + _data_part(ck) + tag, g))
+    return out
+
+
+def _by_condition(rs: list[dict]) -> list[tuple[str, list[dict]]]:
+    """``_by_data``'s groups, each split again by the step its meta-test is of where the runs differ in it (a 40k run
+    and 10k runs of one method are two budgets, not seeds); a label names only what differs."""
+    by_data, steps = _by_data(rs), {r["res"]["step"] for r in rs}
+    if len(steps) == 1:
+        return by_data
+    out = []
+    for label, rd in by_data:
+        for step in sorted({r["res"]["step"] for r in rd}):
+            parts = ([label] if len(by_data) > 1 else []) + [f"{step} steps"]
+            out.append((", ".join(parts), [r for r in rd if r["res"]["step"] == step]))
     return out
 
 
