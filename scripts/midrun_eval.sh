@@ -5,7 +5,7 @@
 # `tcmrl report COPY --no-tsne` into the copy's report/, and archive config.json, split.json, run.json,
 # metrics.csv, eval/ and report/report.md under evidence/midrun/<run without its runs/ prefix>/step-N/
 # (MIDRUN_DIR overrides evidence/midrun).
-# ~5 min for Half-Cheetah-Vel on one busy core; the lanes keep training beside it.
+# ~1 min for Half-Cheetah-Vel on a free core beside one lane (65-72 s, session 38); the lanes keep training beside it.
 # CHECKPOINT=FILE meta-tests that checkpoint instead of the run's current one: a kept one, RUN/checkpoints/step-N.pt
 # (`keep_every`), so that a finished run's course can be read after it.
 # Usage: bash scripts/midrun_eval.sh RUN [EVAL_SEEDS=5]     e.g. bash scripts/midrun_eval.sh runs/v2/cheetah-vel/tcmrl-full/seed0
