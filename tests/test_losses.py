@@ -210,7 +210,7 @@ def test_characteristic_metric_loss_matches_loop(detach, state_norm, form):
             elif form == "distance":
                 total = total + (dcm - d) ** 2
             else:
-                residuals.append(float(r))
+                residuals.append(float(r.detach()))
                 total = total + (r ** 2 if abs(r) <= delta else 2 * delta * (abs(r) - delta / 2))
         return total / P
 

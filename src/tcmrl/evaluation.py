@@ -275,10 +275,12 @@ def record_gif(agent, fam, task_id: int, context: torch.Tensor, path: str, seed:
     from tcmrl.files import atomic_path
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        env = fam.make_env(int(task_id), render_mode="rgb_array")
-    except TypeError:
-        raise ConfigError(f"--gif: family '{fam.name}' has no renderer (MuJoCo families only)") from None
+    probe = fam.make_env(int(task_id))  # asked before render_mode is passed: an env without it warns, then fails
+    can_render = "rgb_array" in probe.metadata.get("render_modes", [])
+    probe.close()
+    if not can_render:
+        raise ConfigError(f"--gif: family '{fam.name}' has no renderer (MuJoCo families only)")
+    env = fam.make_env(int(task_id), render_mode="rgb_array")
     try:
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]
