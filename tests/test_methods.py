@@ -7,6 +7,7 @@ import math
 import os
 import pathlib
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -402,7 +403,13 @@ def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
     mean = float(out.strip().splitlines()[-1].split()[-1])
     assert mean == pytest.approx(res["return"], abs=0.01)
     assert main(["rollout", run, "--task", "9999"]) == 2
-    assert main(["rollout", run, "--gif", str(tmp_path / "x.gif")]) == 2  # point robots have no renderer
+    capsys.readouterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # gymnasium's warning on a render_mode the env lacks: not asked any more
+        assert main(["rollout", run, "--gif", str(tmp_path / "x.gif")]) == 2  # point robots have no renderer
+    captured = capsys.readouterr()
+    assert "no renderer" in captured.err and "task" not in captured.out  # refused before any episode ran
+    assert not (tmp_path / "x.gif").exists()
 
 
 def test_a_moved_run_finds_its_data_refuses_another_and_evaluate_only_reads(data_file, tmp_path, capsys):

@@ -215,7 +215,7 @@ def cmd_rollout(args) -> int:
 
     from tcmrl.agent import Agent, read_split
     from tcmrl.envs import get_family
-    from tcmrl.evaluation import meta_test, record_gif
+    from tcmrl.evaluation import meta_test, record_gif, require_renderer
     from tcmrl.nets import effective_matmul_precision, matmul_precision
 
     if args.episodes < 1:
@@ -226,6 +226,8 @@ def cmd_rollout(args) -> int:
     tasks = args.task if args.task else list(fam.test_tasks)
     for k in tasks:
         fam.task_params(k)  # an unknown task id is one clear error
+    if args.gif:  # refused before the rollout, not after it
+        require_renderer(fam)
     with matmul_precision(effective_matmul_precision(cfg.matmul_precision, agent.device)):
         res = meta_test(agent, fam, tasks, args.episodes - 1, cfg.explore_steps, seed=args.seed)
     t_r = fam.horizon if cfg.explore_steps < 0 else cfg.explore_steps

@@ -265,6 +265,18 @@ def evaluate_run(run_dir: str, seed: int = 0, splits=("test", "train"), offline:
     return results
 
 
+def require_renderer(fam) -> None:
+    """A ConfigError unless the family's env draws frames off-screen (the MuJoCo families). Asked of an env made
+    without ``render_mode``: one made with a mode it lacks warns, then fails."""
+    from tcmrl.errors import ConfigError
+
+    probe = fam.make_env(int(fam.test_tasks[0]))
+    can = "rgb_array" in probe.metadata.get("render_modes", [])
+    probe.close()
+    if not can:
+        raise ConfigError(f"--gif: family '{fam.name}' has no renderer (MuJoCo families only)")
+
+
 def record_gif(agent, fam, task_id: int, context: torch.Tensor, path: str, seed: int = 0, every: int = 2) -> int:
     """One deterministic episode of ``task_id`` acting on ``context`` (1, z), rendered off-screen and written
     as an animated GIF (Pillow); returns the number of frames. MuJoCo families only; off-screen GL comes
@@ -275,11 +287,7 @@ def record_gif(agent, fam, task_id: int, context: torch.Tensor, path: str, seed:
     from tcmrl.files import atomic_path
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    probe = fam.make_env(int(task_id))  # asked before render_mode is passed: an env without it warns, then fails
-    can_render = "rgb_array" in probe.metadata.get("render_modes", [])
-    probe.close()
-    if not can_render:
-        raise ConfigError(f"--gif: family '{fam.name}' has no renderer (MuJoCo families only)")
+    require_renderer(fam)
     env = fam.make_env(int(task_id), render_mode="rgb_array")
     try:
         obs, _ = env.reset(seed=seed)
