@@ -410,6 +410,9 @@ def test_load_run_meta_policy_reproduces_evaluate(data_file, tmp_path, capsys):
     captured = capsys.readouterr()
     assert "no renderer" in captured.err and "task" not in captured.out  # refused before any episode ran
     assert not (tmp_path / "x.gif").exists()
+    (tmp_path / "afile").write_text("")
+    assert main(["rollout", run, "--gif", str(tmp_path / "afile" / "x.gif")]) == 2  # an unwritable --gif: before all
+    assert "--gif's folder" in capsys.readouterr().err and (tmp_path / "afile").read_text() == ""
 
 
 def test_a_moved_run_finds_its_data_refuses_another_and_evaluate_only_reads(data_file, tmp_path, capsys):

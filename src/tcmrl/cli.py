@@ -216,6 +216,7 @@ def cmd_rollout(args) -> int:
     from tcmrl.agent import Agent, read_split
     from tcmrl.envs import get_family
     from tcmrl.evaluation import meta_test, record_gif, require_renderer
+    from tcmrl.files import ensure_dir
     from tcmrl.nets import effective_matmul_precision, matmul_precision
 
     if args.episodes < 1:
@@ -227,6 +228,7 @@ def cmd_rollout(args) -> int:
     for k in tasks:
         fam.task_params(k)  # an unknown task id is one clear error
     if args.gif:  # refused before the rollout, not after it
+        ensure_dir(os.path.dirname(os.path.abspath(args.gif)), "--gif's folder")
         require_renderer(fam)
     with matmul_precision(effective_matmul_precision(cfg.matmul_precision, agent.device)):
         res = meta_test(agent, fam, tasks, args.episodes - 1, cfg.explore_steps, seed=args.seed)
