@@ -367,10 +367,10 @@ def table2_returns_section(ctx: ReportContext) -> list[str]:
         if why:  # the method cannot be run faithfully here: say why instead of printing a number
             md.append(f"| {family} | {method} | {len(rs)} | | n/a: {why} | {pf(p_ood)} | n/a | {pf(p_id)} | | |")
             continue
-        by_data = _by_condition(rs)
-        if len(by_data) > 1:  # runs on other data or trained for other budgets are other experiments: a row each
+        by_condition = _by_condition(rs)
+        if len(by_condition) > 1:  # runs on other data or trained for other budgets are other experiments: a row each
             split_by_data = True
-            for label, rd in by_data:
+            for label, rd in by_condition:
                 md.append(_table2_row(family, f"{method} [{label}]", rd, p_ood, p_id, rows))
         else:
             md.append(_table2_row(family, method, rs, p_ood, p_id, rows))
