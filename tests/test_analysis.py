@@ -1384,3 +1384,21 @@ def test_humanoid_data_diagnostic_splits_the_reward_as_the_env_does(tmp_path, fa
     assert short.returncode == 2 and short.stderr.count("\n") == 1 and "--window" in short.stderr
     bad = subprocess.run([sys.executable, script, str(tmp_path / "none.h5")], capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "none.h5" in bad.stderr
+
+
+def test_midrun_summary_is_the_mean_and_spread_over_the_window_by_hand():
+    """``summarise_midrun`` on three hand-made checkpoints: mean -140, sample s.d. 52.92 (sqrt(2800)), the lowest
+    and highest with their steps, two inside -110 ± 15 (|-100 + 110| = |-120 + 110| = 10); ``midrun_window``
+    keeps steps >= since and names the folder when nothing is left."""
+    from tcmrl.analysis.curves import midrun_window, summarise_midrun
+
+    rows = [{"step": s, "ood": v} for s, v in ((1000, -100.0), (2000, -120.0), (3000, -200.0))]
+    assert summarise_midrun(rows, (-110.0, 15.0)) == (
+        "checkpoints at steps 1000-3000 (3): OOD online mean -140.00, s.d. 52.92 over checkpoints; lowest -200.00 "
+        "(step 3000), highest -100.00 (step 1000); inside the paper's -110.00 ± 15.00: 2 of 3")
+    assert summarise_midrun(rows[2:], None) == ("checkpoints at steps 3000-3000 (1): OOD online mean -200.00 over "
+                                                "checkpoints; lowest -200.00 (step 3000), highest -200.00 (step 3000)")
+    assert midrun_window("D", rows, 1500) == rows[1:] and midrun_window("D", rows, 0) == rows
+    with pytest.raises(ConfigError, match=r"--since 3001: D has no checkpoint meta-test at step >= 3001 \(its last is "
+                                          r"step 3000\)"):
+        midrun_window("D", rows, 3001)

@@ -4,6 +4,7 @@ import dataclasses
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 
@@ -907,6 +908,22 @@ def test_plot_midrun_tabulates_and_draws_each_checkpoint_meta_test(data_file, tm
     assert f"paper Table 2 (OOD) {float(cell['mean']):.2f} ± {float(cell['ci95']):.2f}" in text
     random = json.load(open(d / "step-4" / "eval" / "results.json"))["ood"]["random_policy_return"]
     assert f"random policy (OOD) {random:.2f}" in text
+    oods = [json.load(open(d / f"step-{s}" / "eval" / "results.json"))["ood"]["return"] for s in (2, 4)]
+    summary = [ln for ln in text.splitlines() if ln.startswith("checkpoints at steps ")]
+    low, high = ((2, 4)[oods.index(f(oods))] for f in (min, max))
+    assert summary == [f"checkpoints at steps 2-4 (2): OOD online mean {statistics.mean(oods):.2f}, s.d. "
+                       f"{statistics.stdev(oods):.2f} over checkpoints; lowest {min(oods):.2f} (step "
+                       f"{low}), highest {max(oods):.2f} (step {high}); "
+                       f"inside the paper's {float(cell['mean']):.2f} ± {float(cell['ci95']):.2f}: "
+                       f"{sum(abs(v - float(cell['mean'])) <= float(cell['ci95']) for v in oods)} of 2"]
+    assert main(["plot", "--midrun", str(d), "--out", str(out), "--since", "3"]) == 0
+    assert f"checkpoints at steps 4-4 (1): OOD online mean {oods[1]:.2f} over checkpoints;" in capsys.readouterr().out
+    late = tmp_path / "late.png"
+    assert main(["plot", "--midrun", str(d), "--out", str(late), "--since", "5"]) == 2 and not late.exists()
+    err = capsys.readouterr().err
+    assert "--since 5:" in err and "its last is step 4" in err and len(err.strip().splitlines()) == 1
+    assert main(["plot", str(run), "--out", str(late), "--since", "2"]) == 2 and not late.exists()
+    assert "--since goes with --midrun" in capsys.readouterr().err
     blocker = tmp_path / "a-file"
     blocker.write_text("x")  # an --out below a plain file cannot be written, even by root
     assert main(["plot", "--midrun", str(d), "--out", str(blocker / "m.png")]) == 2 and blocker.read_text() == "x"

@@ -284,9 +284,11 @@ def cmd_plot(args) -> int:
     from tcmrl.files import ensure_dir
 
     ensure_dir(os.path.dirname(os.path.abspath(args.out)), "--out's folder")  # before anything is read or drawn
+    if args.since and not args.midrun:
+        raise ConfigError("--since goes with --midrun (it picks the checkpoints that the summary line averages)")
     if args.midrun:
-        for d, rows in plot_midrun(args.runs, args.out).items():
-            print("\n".join(format_midrun(d, rows)) + "\n")
+        for d, rows in plot_midrun(args.runs, args.out, since=args.since).items():
+            print("\n".join(format_midrun(d, rows, since=args.since)) + "\n")
         print(f"wrote {args.out}")
         return 0
     summary = plot_curves(args.runs, args.out, metric=args.metric)
@@ -525,6 +527,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     pl.add_argument("--metric", default="eval/return_ood", help="a logged metric (default eval/return_ood)")
     pl.add_argument("--midrun", action="store_true", help="the arguments are folders of checkpoint meta-tests "
                     "(evidence/midrun/..., scripts/midrun_eval.sh): a table each and one panel each")
+    pl.add_argument("--since", type=NONNEG, default=0, metavar="STEP", help="with --midrun: the summary line "
+                    "averages the checkpoints from this step on (default: all), e.g. the last 10k of a 40k run")
     pl.set_defaults(func=cmd_plot)
 
     sw = sub.add_parser("sweep", help="run a grid (families x methods x variants x seeds) and report it")

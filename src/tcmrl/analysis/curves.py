@@ -145,8 +145,36 @@ def _latest(rows: list[dict], key: str):
     return next((r[key] for r in reversed(rows) if r[key] is not None), None)
 
 
-def format_midrun(d: str, rows: list[dict]) -> list[str]:
-    """The rows of one midrun folder as a markdown table (n evaluation seeds; the paper's cell in the title)."""
+def midrun_window(d: str, rows: list[dict], since: int = 0) -> list[dict]:
+    """The rows of a midrun folder from step ``since`` on, or a ConfigError naming the folder if there are none."""
+    window = [r for r in rows if r["step"] >= since]
+    if not window:
+        raise ConfigError(f"--since {since}: {d} has no checkpoint meta-test at step >= {since} "
+                          f"(its last is step {rows[-1]['step']})")
+    return window
+
+
+def summarise_midrun(rows: list[dict], paper: tuple[float, float] | None) -> str:
+    """One line on the OOD online returns of a window of checkpoints: their mean and sample s.d. over
+    checkpoints, the lowest and highest with their steps, and how many lie inside the paper's interval.
+
+    The checkpoints of a run swing (Half-Cheetah-Vel: by up to ~150 between checkpoints 2,500 steps apart), so
+    the mean over the last checkpoints says more about a run than its final meta-test alone."""
+    ood = np.array([r["ood"] for r in rows])
+    lo, hi = int(ood.argmin()), int(ood.argmax())
+    sd = f", s.d. {ood.std(ddof=1):.2f}" if len(ood) > 1 else ""
+    line = (f"checkpoints at steps {rows[0]['step']}-{rows[-1]['step']} ({len(ood)}): OOD online mean {ood.mean():.2f}"
+            f"{sd} over checkpoints; lowest {ood[lo]:.2f} (step {rows[lo]['step']}), highest {ood[hi]:.2f} "
+            f"(step {rows[hi]['step']})")
+    if paper:
+        inside = int((np.abs(ood - paper[0]) <= paper[1]).sum())
+        line += f"; inside the paper's {paper[0]:.2f} ± {paper[1]:.2f}: {inside} of {len(ood)}"
+    return line
+
+
+def format_midrun(d: str, rows: list[dict], since: int = 0) -> list[str]:
+    """The rows of one midrun folder as a markdown table (n evaluation seeds; the paper's cell in the title),
+    then the summary of its checkpoints from step ``since`` on (``summarise_midrun``)."""
     f = lambda v: "" if v is None else f"{v:.2f}"  # noqa: E731
     r0, data, random = rows[0], _latest(rows, "data"), _latest(rows, "random")
     paper = paper_cell(r0["family"], r0["method"])
@@ -159,12 +187,14 @@ def format_midrun(d: str, rows: list[dict]) -> list[str]:
         seeds = " ".join(f"{v:.2f}" for v in r["ood_per_seed"])
         lines.append(f"| {r['step']} | **{r['ood']:.2f}** ({len(r['ood_per_seed'])}: {seeds}) | "
                      f"{f(r['ood_offline'])} | {f(r['id'])} / {f(r['id_offline'])} |")
-    return lines
+    return lines + ["", summarise_midrun(midrun_window(d, rows, since), paper)]
 
 
-def plot_midrun(dirs: list[str], out: str) -> dict:
+def plot_midrun(dirs: list[str], out: str, since: int = 0) -> dict:
     """Write one panel per midrun folder to ``out`` (OOD online with its evaluation seeds' range, offline-context,
-    the dataset's mean, the random policy, the paper's cell with its interval); returns {dir: rows}."""
+    the dataset's mean, the random policy, the paper's cell with its interval, and with ``since`` > 0 the window
+    that ``format_midrun`` summarises shaded); returns {dir: rows}. Nothing is drawn if a folder has no meta-test
+    at or after ``since``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -173,6 +203,8 @@ def plot_midrun(dirs: list[str], out: str) -> dict:
     from tcmrl.files import save_figure
 
     read = {d: read_midrun(d) for d in dirs}
+    for d, rows in read.items():
+        midrun_window(d, rows, since)
     fig, axes = plt.subplots(1, len(dirs), figsize=(6 * len(dirs), 4), squeeze=False)
     for ax, rows in zip(axes[0], read.values()):
         steps = [r["step"] for r in rows]
@@ -192,6 +224,8 @@ def plot_midrun(dirs: list[str], out: str) -> dict:
         if paper:
             ax.axhspan(paper[0] - paper[1], paper[0] + paper[1], color="tab:green", alpha=0.15,
                        label=f"paper Table 2: {paper[0]:.1f} ± {paper[1]:.1f}")
+        if since > 0:
+            ax.axvspan(since, steps[-1], color="grey", alpha=0.08, label=f"summarised: steps >= {since}")
         ax.set_title(f"{r0['family']} {r0['method']} seed {r0['seed']}")
         ax.set_xlabel("gradient steps")
         ax.set_ylabel("meta-test return")
