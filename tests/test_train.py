@@ -864,6 +864,20 @@ def test_midrun_eval_meta_tests_a_copy_and_archives_its_results(data_file, tmp_p
     assert res2["step"] == 2 and res2["ood"]["return"] != res["ood"]["return"]
     bad = subprocess.run(cmd, capture_output=True, text=True, env={**env, "CHECKPOINT": str(tmp_path / "no.pt")})
     assert bad.returncode == 2 and "no such file" in bad.stderr
+    # CHECKPOINT=kept: the kept checkpoint whose folder is gone is meta-tested again (the same numbers), the one
+    # still there is skipped
+    assert sorted(os.listdir(run / "checkpoints")) == ["step-0000002.pt", "step-0000004.pt"]
+    shutil.rmtree(step_dir.parent / "step-2")
+    every = subprocess.run(cmd, capture_output=True, text=True, env={**env, "CHECKPOINT": "kept"})
+    assert every.returncode == 0, every.stderr
+    assert "step 4 was read before, skipped" in every.stdout and every.stdout.count("midrun_eval: wrote") == 1
+    redo = json.load(open(step_dir.parent / "step-2" / "eval" / "results.json"))["ood"]
+    assert {k: v for k, v in redo.items() if k != "test_time_s"} == {k: v for k, v in res2["ood"].items()
+                                                                     if k != "test_time_s"}
+    assert json.load(open(step_dir / "eval" / "results.json")) == res
+    shutil.rmtree(run / "checkpoints")
+    none = subprocess.run(cmd, capture_output=True, text=True, env={**env, "CHECKPOINT": "kept"})
+    assert none.returncode == 2 and "holds no step-N.pt" in none.stderr
 
 
 def test_plot_midrun_tabulates_and_draws_each_checkpoint_meta_test(data_file, tmp_path, capsys):
