@@ -41,10 +41,21 @@ def seeds_of(cell: str) -> list[int]:
     return seeds
 
 
+def family_of(cell: str) -> str:
+    """'[Half-Cheetah-Vel](docs/report-cheetah-vel-v2-seeds/report.md)' -> 'cheetah-vel': the longest family name
+    that the report's folder name is or begins with (any suffix: -v2, -ablation, -40k, ...)."""
+    from tcmrl.envs import FAMILIES
+
+    name = re.search(r"docs/report-([\w.-]+)/", cell).group(1)
+    names = [f for f in FAMILIES if name == f or name.startswith(f + "-")]
+    assert names, f"README row {cell!r}: its report names no family"
+    return max(names, key=len)
+
+
 def test_readme_evidence_table_is_the_archived_evidence():
     t2 = {(r["family"], r["method"], r["split"]): r["mean"] for r in table2_returns()}
     for family_cell, seeds_cell, tcmrl_cell, focal_cell, paper_cell, random_cell, data_cell in readme_rows():
-        family = re.search(r"docs/report-(.+?)(?:-v2|-ablation)", family_cell).group(1)
+        family = family_of(family_cell)
         seeds, steps = seeds_of(seeds_cell), int(seeds_cell.split("×")[1].split("k")[0]) * 1000
         root = re.search(r"evidence/([\w.-]+)", seeds_cell)  # a row may name its root: "(seed 2, evidence/v2-40k)"
         root = root.group(1) if root else "v2"
@@ -75,4 +86,9 @@ def test_readme_table_reader_reads_what_it_should():
     assert seeds_of("1 × 20k (seed 1)") == [1] and seeds_of("1 × 40k (seed 2, evidence/v2-40k)") == [2]
     with pytest.raises(AssertionError):
         seeds_of("2 × 10k (seed 1)")
+    assert family_of("[Half-Cheetah-Vel](docs/report-cheetah-vel-40k/report.md)") == "cheetah-vel"
+    assert family_of("[Point-Robot](docs/report-point-robot-ablation/report.md)") == "point-robot"
+    assert family_of("[S](docs/report-sparse-point-robot-pearl-v2/report.md)") == "sparse-point-robot-pearl"
+    with pytest.raises(AssertionError):
+        family_of("[X](docs/report-cheetah/report.md)")
     assert len(readme_rows()) == 6
