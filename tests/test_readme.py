@@ -91,4 +91,4 @@ def test_readme_table_reader_reads_what_it_should():
     assert family_of("[S](docs/report-sparse-point-robot-pearl-v2/report.md)") == "sparse-point-robot-pearl"
     with pytest.raises(AssertionError):
         family_of("[X](docs/report-cheetah/report.md)")
-    assert len(readme_rows()) == 6
+    assert len(readme_rows()) == 7
