@@ -1251,7 +1251,8 @@ def test_evidence_status_finds_each_run_here_archived_or_committed(tiny_sweep, t
     assert all((r["state"], r["step"]) == ("starts from", 6) for r in started.values())
     assert all(r["state"] == "not started" for r in status("new", evidence, steps=12, seeds=[5]).values())
     lines = mod.format_rows(list(longer.values()))
-    assert len(lines) == 6 and "| AVX2 | partial 6/12 here |" in lines[2]
+    kind = torch.backends.cpu.get_cpu_capability().replace("AVX512", "AVX-512")  # the kind that wrote the tiny file
+    assert len(lines) == 6 and f"| {kind} | partial 6/12 here |" in lines[2]
     assert all(r["left"] and r["left"] > 0 for r in longer.values()) and all(r["left"] == 0 for r in here.values())
     from tcmrl.files import RunLock
 
