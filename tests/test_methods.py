@@ -40,15 +40,17 @@ LOGGED_SINCE_GOLDEN = {"ctx_saturated_dims", "enc_grad_norm"}
 
 def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     """TCMRL's and FOCAL's logs of three steps equal, bit for bit, those of the code before the refactor
-    (tests/golden/make_method_losses.py, run at the commit before it on the same kind of CPU); the
-    context-spread diagnostics to rounding (session 6 computes them without a device sync). On a kind of CPU
-    without a golden file, to float32 kernel rounding against the AVX-512 one (AVX2 differs by up to 1.6e-3)."""
+    (tests/golden/make_method_losses.py, run at the commit before it on the same kind and vendor of CPU); the
+    context-spread diagnostics to rounding (session 6 computes them without a device sync). On a CPU without a
+    golden file, to float32 kernel rounding against the Intel AVX-512 one (AVX2 differs by up to 1.6e-3, an AMD
+    Zen 5's AVX512 kernels by ~1e-4)."""
     sys.path.insert(0, str(ROOT / "tests" / "golden"))
     from make_method_losses import CASES, golden_name, logs_of
 
     path = ROOT / "tests" / "golden" / golden_name()
     exact = path.exists()
-    want = json.loads((path if exact else ROOT / "tests" / "golden" / golden_name("AVX512")).read_text())
+    near = ROOT / "tests" / "golden" / golden_name("AVX512", "GenuineIntel")
+    want = json.loads((path if exact else near).read_text())
     for method, brac in CASES:
         got = logs_of(data_file, method, brac, str(tmp_path / f"{method}{brac}"))
         for step, (g, w) in enumerate(zip(got, want[f"{method}-brac{int(brac)}"])):

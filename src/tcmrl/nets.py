@@ -17,22 +17,26 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 # TrainConfig.matmul_precision (tcmrl.config.MATMUL_PRECISIONS): "ieee" = float32 matmuls in full
 # float32 (the default, exact); "bf16" = float32 tensors, but oneDNN rounds matmul inputs to bfloat16 and
-# accumulates in float32 on the CPU's bf16 units (AMX / AVX512-BF16): the CPU's analogue of TF32 on
+# accumulates in float32 on the CPU's bf16 units (AMX; see bf16_matmul_supported): the CPU's analogue of TF32 on
 # GPUs, ~4x the sgemm rate here. On a CUDA device "bf16" selects TF32 matmuls (10 mantissa bits, bf16 has 7).
 
 
 @functools.cache
 def bf16_matmul_supported() -> bool:
-    """Whether ``matmul_precision("bf16")`` really rounds CPU matmul inputs to bfloat16: probed, because oneDNN
-    reports bf16 support on any AVX-512 CPU (``_is_mkldnn_bf16_supported``), yet without AVX512-BF16 or AMX
-    (session 12's Skylake Xeon) the setting is silently ignored and the matmuls stay exact float32."""
+    """Whether ``matmul_precision("bf16")`` really rounds CPU matmul inputs to bfloat16: probed by the size of the
+    error, because oneDNN reports bf16 support on any AVX-512 CPU (``_is_mkldnn_bf16_supported``) and then may
+    ignore the setting. Without AVX512-BF16 or AMX (session 12's Skylake Xeon) the matmuls stay MKL's exact float32;
+    on session 41's Zen 5 (AVX512-BF16, no AMX) oneDNN v3.12 runs its own float32 brgemm kernel with the bf16
+    attribute unused, so the product differs from MKL's, but only at float32 rounding (~3e-7 relative, where bf16
+    inputs give ~2e-3)."""
     if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
         return False
     g = torch.Generator().manual_seed(0)
     a, b = torch.randn(64, 256, generator=g), torch.randn(256, 64, generator=g)
     exact = a @ b
     with matmul_precision("bf16"):
-        return not torch.equal(a @ b, exact)
+        rel = ((a @ b - exact).norm() / exact.norm()).item()
+    return rel > 1e-4  # bf16's 8-bit mantissa: ~2e-3 here; float32 in another summation order: ~1e-7
 
 
 def effective_matmul_precision(precision: str, device: torch.device | str) -> str:

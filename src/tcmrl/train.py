@@ -168,8 +168,8 @@ class Trainer:
         if self.matmul_precision_effective != cfg.matmul_precision:
             import warnings
 
-            warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units (AMX or "
-                          "AVX512-BF16), so its matmuls run in exact float32", stacklevel=2)
+            warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units that "
+                          "oneDNN uses (AMX), so its matmuls run in exact float32", stacklevel=2)
         ds = dataset if dataset is not None else load(cfg.data, family=cfg.family)
         self.dataset = ds = ds.with_checkpoints(*cfg.data_selection)
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))

@@ -1,12 +1,13 @@
-"""Write tests/golden/method_losses-<CPU>.json: the logs of three training steps of TCMRL and FOCAL (tiny config,
-point-robot quick data), made with the code before the method-seam refactor (issue 11, commit eab5685) and
+"""Write tests/golden/method_losses-<CPU>-<vendor>.json: the logs of three training steps of TCMRL and FOCAL (tiny
+config, point-robot quick data), made with the code before the method-seam refactor (issue 11, commit eab5685) and
 compared exactly by tests/test_methods.py::test_losses_bit_identical_to_before_the_seam.
 
-<CPU> is ``torch.backends.cpu.get_cpu_capability()``: float32 kernels round differently on AVX-512 and AVX2
-(relative differences up to ~2e-3 after three steps), so bits are compared only against a file made on the same
-kind of CPU. A new kind: check out eab5685, copy this file's writer into it if needed, run it there
-(``PYTHONPATH=src python tests/golden/make_method_losses.py``) and add the file it writes. Rerun only on
-purpose."""
+<CPU> is ``torch.backends.cpu.get_cpu_capability()`` and <vendor> the CPU's vendor_id: float32 kernels round
+differently on AVX-512 and AVX2 (relative differences up to ~2e-3 after three steps), and MKL picks its kernels by
+vendor as well (session 41's AMD Zen 5 runs AVX512 kernels that differ from an Intel Xeon's by ~1e-4), so bits are
+compared only against a file made on the same kind and vendor of CPU. A new kind: check out eab5685, copy this
+file's writer into it if needed, run it there (``PYTHONPATH=src python tests/golden/make_method_losses.py``) and
+add the file it writes. Rerun only on purpose."""
 
 import json
 import os
@@ -22,8 +23,11 @@ from tcmrl.train import Trainer
 CASES = [("tcmrl", False), ("tcmrl", True), ("focal", False), ("focal", True)]
 
 
-def golden_name(capability: str | None = None) -> str:
-    return f"method_losses-{capability or torch.backends.cpu.get_cpu_capability()}.json"
+def golden_name(capability: str | None = None, vendor: str | None = None) -> str:
+    from tcmrl.provenance import cpuinfo_field
+
+    return (f"method_losses-{capability or torch.backends.cpu.get_cpu_capability()}-"
+            f"{vendor or cpuinfo_field('vendor_id')}.json")
 
 
 def logs_of(data: str, method: str, brac: bool, run_dir: str) -> list[dict]:
