@@ -444,6 +444,19 @@ def test_train_and_evaluate_holds_the_run_lock_while_it_meta_tests(data_file, tm
     assert seen == [True] and res["step"] == 4 and not RunLock.held(run)
 
 
+def test_the_bf16_probe_says_whether_the_setting_rounds_to_bf16():
+    """On every CPU: the probe is True exactly where the bf16 setting rounds a matmul of other shapes to bf16's
+    error. Session 41's Zen 5 (oneDNN runs the setting as a float32 kernel of its own, ~3e-7 off MKL's) fooled
+    a probe that asked only whether the product changes."""
+    g = torch.Generator().manual_seed(1)
+    a, b = torch.randn(300, 128, generator=g), torch.randn(128, 96, generator=g)
+    exact = a @ b
+    with matmul_precision("bf16"):
+        rel = ((a @ b - exact).norm() / exact.norm()).item()
+    assert (rel > 1e-4) == bf16_matmul_supported(), rel
+    assert rel < 1e-2
+
+
 @needs_bf16
 def test_bf16_matmul_precision_is_applied_and_scoped(data_file, tmp_path):
     a, b = torch.randn(512, 256), torch.randn(256, 256)
