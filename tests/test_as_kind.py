@@ -16,14 +16,16 @@ AS_KIND = ["bash", os.path.join(ROOT, "scripts", "as_kind.sh")]
 # as_kind-capped probe matches an entry of its kind, vendor and versions remakes those files bit for bit (as far as
 # the probe sees; a resume still checks the dataset's fingerprint). Add an entry from a machine of a new kind:
 # `bash scripts/as_kind.sh KIND .venv/bin/python scripts/kernel_probe.py` (or the plain probe for its own kind).
+# "golden": the pre-seam loss logs (tests/golden/) that a machine with these fingerprints reproduces bit for bit
+# (tests/test_methods.py compares exactly only there; session 41's Zen 5 has the Zen 3's fingerprints natively).
 RECORDED = [
     {"where": "session 23: AMD EPYC (Zen 3), native AVX2; the Walker, Ant and cheetah-seed-1 files",
-     "kind": "AVX2", "vendor": "AuthenticAMD",
+     "kind": "AVX2", "vendor": "AuthenticAMD", "golden": "method_losses-AVX2-AuthenticAMD.json",
      "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
      "hashes": {"backward": "8e15081a3d117387", "elementwise": "2fe65f37933f508c", "matmul": "21f7a915c16006fc",
                 "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
     {"where": "session 29: Intel Xeon @ 2.60GHz, native AVX-512; remade the Hopper file of sessions 8-15 bit for bit",
-     "kind": "AVX512", "vendor": "GenuineIntel",
+     "kind": "AVX512", "vendor": "GenuineIntel", "golden": "method_losses-AVX512-GenuineIntel.json",
      "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
      "hashes": {"backward": "6bcdbd3e970f1271", "elementwise": "a5a00e43a60dd7f6", "matmul": "e38ad3ac12f7f112",
                 "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},

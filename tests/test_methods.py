@@ -40,17 +40,22 @@ LOGGED_SINCE_GOLDEN = {"ctx_saturated_dims", "enc_grad_norm"}
 
 def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     """TCMRL's and FOCAL's logs of three steps equal, bit for bit, those of the code before the refactor
-    (tests/golden/make_method_losses.py, run at the commit before it on the same kind and vendor of CPU); the
-    context-spread diagnostics to rounding (session 6 computes them without a device sync). On a CPU without a
-    golden file, to float32 kernel rounding against the Intel AVX-512 one (AVX2 differs by up to 1.6e-3, an AMD
-    Zen 5's AVX512 kernels by ~1e-4)."""
+    (tests/golden/make_method_losses.py, run at the commit before it) on a machine whose kernel fingerprints
+    (scripts/kernel_probe.py) are those of a machine that reproduced the file (``RECORDED``'s "golden" in
+    tests/test_as_kind.py); the context-spread diagnostics to rounding (session 6 computes them without a device
+    sync). Elsewhere, to float32 kernel rounding against the Intel AVX-512 file: AVX2 differs from it by up to
+    1.6e-3, and MKL picks kernels by vendor, so neither the CPU kind nor its vendor decides (session 41's AMD Zen 5
+    runs AVX512 kernels, 5e-4 off the Xeons' file and bit for bit on the AMD AVX2 one)."""
     sys.path.insert(0, str(ROOT / "tests" / "golden"))
-    from make_method_losses import CASES, golden_name, logs_of
+    from make_method_losses import CASES, logs_of
 
-    path = ROOT / "tests" / "golden" / golden_name()
-    exact = path.exists()
-    near = ROOT / "tests" / "golden" / golden_name("AVX512", "GenuineIntel")
-    want = json.loads((path if exact else near).read_text())
+    from test_as_kind import RECORDED, probe
+
+    here = probe()["hashes"]
+    match = [r["golden"] for r in RECORDED if "golden" in r and r["hashes"] == here]
+    exact = bool(match)
+    name = match[0] if exact else "method_losses-AVX512-GenuineIntel.json"
+    want = json.loads((ROOT / "tests" / "golden" / name).read_text())
     for method, brac in CASES:
         got = logs_of(data_file, method, brac, str(tmp_path / f"{method}{brac}"))
         for step, (g, w) in enumerate(zip(got, want[f"{method}-brac{int(brac)}"])):

@@ -2,12 +2,14 @@
 config, point-robot quick data), made with the code before the method-seam refactor (issue 11, commit eab5685) and
 compared exactly by tests/test_methods.py::test_losses_bit_identical_to_before_the_seam.
 
-<CPU> is ``torch.backends.cpu.get_cpu_capability()`` and <vendor> the CPU's vendor_id: float32 kernels round
-differently on AVX-512 and AVX2 (relative differences up to ~2e-3 after three steps), and MKL picks its kernels by
-vendor as well (session 41's AMD Zen 5 runs AVX512 kernels that differ from an Intel Xeon's by ~1e-4), so bits are
-compared only against a file made on the same kind and vendor of CPU. A new kind: check out eab5685, copy this
-file's writer into it if needed, run it there (``PYTHONPATH=src python tests/golden/make_method_losses.py``) and
-add the file it writes. Rerun only on purpose."""
+<CPU> is ``torch.backends.cpu.get_cpu_capability()`` and <vendor> the CPU's vendor_id, as a label: float32
+kernels round differently on AVX-512 and AVX2 (relative differences up to ~2e-3 after three steps) and MKL picks
+its kernels by vendor too, but what decides is the kernels themselves (session 41's AMD Zen 5 runs AVX512 kernels
+and reproduces the AMD AVX2 file bit for bit), so the test compares bits where the machine's fingerprints
+(scripts/kernel_probe.py) are those recorded with the file ("golden" in tests/test_as_kind.py's RECORDED). A new
+kind: check out eab5685, copy this file's writer into it if needed, run it there (``PYTHONPATH=src python
+tests/golden/make_method_losses.py``), add the file it writes and the machine's fingerprints with "golden" naming
+it. Rerun only on purpose."""
 
 import json
 import os
@@ -23,11 +25,10 @@ from tcmrl.train import Trainer
 CASES = [("tcmrl", False), ("tcmrl", True), ("focal", False), ("focal", True)]
 
 
-def golden_name(capability: str | None = None, vendor: str | None = None) -> str:
+def golden_name() -> str:
     from tcmrl.provenance import cpuinfo_field
 
-    return (f"method_losses-{capability or torch.backends.cpu.get_cpu_capability()}-"
-            f"{vendor or cpuinfo_field('vendor_id')}.json")
+    return f"method_losses-{torch.backends.cpu.get_cpu_capability()}-{cpuinfo_field('vendor_id')}.json"
 
 
 def logs_of(data: str, method: str, brac: bool, run_dir: str) -> list[dict]:
