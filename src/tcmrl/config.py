@@ -13,6 +13,7 @@ import re
 import typing
 from dataclasses import dataclass
 
+from tcmrl.envs import FAMILIES
 from tcmrl.errors import ConfigError
 from tcmrl.methods.base import DEFAULT_METHOD
 
@@ -165,19 +166,19 @@ class TrainConfig:
 
 # Per-family defaults of the backbone (SPEC §3; steps from the paper's H.2). A method's own per-family
 # defaults (TCMRL's K, ...) live with the method: ``ContextMethod.family_defaults`` in ``methods/``; a
-# reward variant (``*-pearl``) takes its base family's there, and has the same row as its base here.
+# reward variant (``*-pearl``) takes its base family's there and here (its row is its base's, added below).
 FAMILY_DEFAULTS: dict[str, dict] = {
     "point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=50_000),
     "sparse-point-robot": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
-    "sparse-point-robot-pearl": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
     "point-robot-wind": dict(gamma=0.9, reward_scale=100.0, brac=False, steps=100_000),
     "cheetah-vel": dict(alpha_init=50.0, alpha_max=2000.0, steps=40_000),
     "hopper-rand-params": dict(alpha_init=50.0, alpha_max=1e4, steps=100_000),
     "walker-rand-params": dict(alpha_init=50.0, alpha_max=1e4, latent=40, steps=100_000),
     "ant-goal": dict(alpha_init=500.0, alpha_max=2000.0, steps=200_000),
     "humanoid-dir": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
-    "humanoid-dir-pearl": dict(alpha_init=500.0, alpha_max=2000.0, steps=100_000),
 }
+FAMILY_DEFAULTS.update({name: dict(FAMILY_DEFAULTS[spec.paper_name])
+                        for name, spec in FAMILIES.items() if spec.paper_name})
 
 # Fields that say how a run is executed, not what it computes: a resumed run or a reused sweep trial may
 # change them (``steps``: to train on; ``checkpoint_every``: a slow run resumed near a deadline may save
