@@ -45,6 +45,9 @@ def probe() -> dict:
     x = torch.randn(4096, 64, generator=g)
     elem = [torch.tanh(x), torch.exp(x), torch.log(torch.nn.functional.softplus(x) + 1e-8), torch.sigmoid(x),
             x.sum(0), x.mean(1), torch.relu(x) ** 2]
+    # log-softmax (TCMRL's L_Cycl, CORRO's InfoNCE): its AVX512 kernel rounds otherwise than its AVX2 one on a Zen 5,
+    # whose every other hash here equals the AVX2 machines' (session 41: the quickstart's TCMRL differed from step 2)
+    soft = [torch.log_softmax(x, 1), torch.log_softmax(x[:, :20], 1), torch.nn.functional.cross_entropy(x, x.argmax(1))]
     w = torch.randn(64, 32, generator=g, requires_grad=True)
     xg = x.clone().requires_grad_(True)
     torch.tanh(xg @ w).exp().mean().backward()
@@ -65,7 +68,7 @@ def probe() -> dict:
         "bf16_matmul": bf16_matmul_supported(),
         "hashes": {"torch_random": _h(*(t.numpy() for t in rand)), "matmul": _h(*(t.numpy() for t in mats)),
                    "elementwise": _h(*(t.numpy() for t in elem)),
-                   "backward": _h(xg.grad.numpy(), w.grad.numpy()),
+                   "backward": _h(xg.grad.numpy(), w.grad.numpy()), "softmax": _h(*(t.numpy() for t in soft)),
                    "numpy": _h(*npy), "mujoco": _h(np.array(states))},
     }
 

@@ -23,7 +23,9 @@ RECORDED = [
      "kind": "AVX2", "vendor": "AuthenticAMD", "golden": "method_losses-AVX2-AuthenticAMD.json",
      "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
      "hashes": {"backward": "8e15081a3d117387", "elementwise": "2fe65f37933f508c", "matmul": "21f7a915c16006fc",
-                "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
+                "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f",
+                # added in session 41, on its Zen 5 under as_kind AVX2 (every older hash equal to the Zen 3's there)
+                "softmax": "41653ffe53e070c7"}},
     {"where": "session 29: Intel Xeon @ 2.60GHz, native AVX-512; remade the Hopper file of sessions 8-15 bit for bit",
      "kind": "AVX512", "vendor": "GenuineIntel", "golden": "method_losses-AVX512-GenuineIntel.json",
      "versions": {"mujoco": "4.2.0", "numpy": "2.4.6", "torch": "2.13.0+cpu"},
@@ -31,6 +33,12 @@ RECORDED = [
                 "mujoco": "2a6fbefb59510abe", "numpy": "6deeb28948cffa67", "torch_random": "521231c518db6b1f"}},
 ]
 NATIVE = torch.backends.cpu.get_cpu_capability()
+
+
+def agrees(hashes: dict, entry: dict) -> bool:
+    """``hashes`` (a probe's) equal the entry's in every kernel it recorded: an entry older than a hash of the probe
+    (session 29's has no "softmax") is compared on what it has."""
+    return all(hashes.get(k) == v for k, v in entry["hashes"].items())
 
 
 def probe(*prefix, env=None) -> dict:
@@ -53,7 +61,16 @@ def test_native_kernels_match_the_recorded_ones_of_this_kind_of_machine():
                                                                               got["versions"])]
     if not same:
         pytest.skip(f"no fingerprints recorded for {got['kind']} kernels on {got['vendor']} with {got['versions']}")
-    assert got["hashes"] == same[0]["hashes"], f"this machine does not reproduce {same[0]['where']}"
+    assert agrees(got["hashes"], same[0]), f"this machine does not reproduce {same[0]['where']}"
+
+
+def test_the_probe_sees_log_softmax_kernels():
+    """ATen's AVX2 log-softmax instead of the native one: on an AVX-512 CPU whose other hashes equal the AVX2
+    machines' (session 41's Zen 5) this was the probe's blind spot, and TCMRL's L_Cycl reads it."""
+    if NATIVE != "AVX512":
+        pytest.skip(f"an AVX-512 machine's check (this one runs {NATIVE} kernels)")
+    native, capped = probe(), probe(env={"ATEN_CPU_CAPABILITY": "avx2"})
+    assert capped["kind"] == "AVX2" and native["hashes"]["softmax"] != capped["hashes"]["softmax"]
 
 
 def test_the_probe_sees_a_change_of_kernels():
@@ -76,11 +93,11 @@ def test_avx2_kernels_here_match_the_recorded_ones_of_this_kind_of_machine():
     if not same:
         pytest.skip(f"no fingerprints recorded for {got['kind']} kernels on {got['vendor']} with {got['versions']}")
     assert got["bf16_matmul"] is False  # an AVX2 machine has no bf16 units: bf16 runs there are exact float32
-    if got["hashes"] != same[0]["hashes"] and NATIVE != "AVX2":
+    if not agrees(got["hashes"], same[0]) and NATIVE != "AVX2":
         # a finding about this CPU, not a defect of the code: its lanes run only their own kind's lines
         pytest.xfail(f"as_kind AVX2 does not reproduce {same[0]['where']} on this {NATIVE} CPU: "
                      f"{got['hashes']} (do not run AVX2 lines here)")
-    assert got["hashes"] == same[0]["hashes"], f"this AVX2 machine does not reproduce {same[0]['where']}"
+    assert agrees(got["hashes"], same[0]), f"this AVX2 machine does not reproduce {same[0]['where']}"
 
 
 @pytest.mark.parametrize("args, word", [(["AVX9", "true"], "KIND must be AVX2"), (["AVX2"], "no command"),

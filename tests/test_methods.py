@@ -45,14 +45,15 @@ def test_losses_bit_identical_to_before_the_seam(data_file, tmp_path):
     tests/test_as_kind.py); the context-spread diagnostics to rounding (session 6 computes them without a device
     sync). Elsewhere, to float32 kernel rounding against the Intel AVX-512 file: AVX2 differs from it by up to
     1.6e-3, and MKL picks kernels by vendor, so neither the CPU kind nor its vendor decides (session 41's AMD Zen 5
-    runs AVX512 kernels, 5e-4 off the Xeons' file and bit for bit on the AMD AVX2 one)."""
+    runs AVX512 kernels: 5e-4 off the Xeons' file, bit for bit on the AMD AVX2 one, yet its log-softmax rounds
+    otherwise than AVX2's, so it is compared to rounding)."""
     sys.path.insert(0, str(ROOT / "tests" / "golden"))
     from make_method_losses import CASES, logs_of
 
-    from test_as_kind import RECORDED, probe
+    from test_as_kind import RECORDED, agrees, probe
 
     here = probe()["hashes"]
-    match = [r["golden"] for r in RECORDED if "golden" in r and r["hashes"] == here]
+    match = [r["golden"] for r in RECORDED if "golden" in r and agrees(here, r)]
     exact = bool(match)
     name = match[0] if exact else "method_losses-AVX512-GenuineIntel.json"
     want = json.loads((ROOT / "tests" / "golden" / name).read_text())
