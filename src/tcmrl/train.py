@@ -169,7 +169,8 @@ class Trainer:
             import warnings
 
             warnings.warn("config field 'matmul_precision' = 'bf16': this CPU has no bf16 matmul units that "
-                          "oneDNN uses (AMX), so its matmuls run in exact float32", stacklevel=2)
+                          "oneDNN uses (tcmrl.nets.bf16_matmul_supported), so its matmuls run in exact float32",
+                          stacklevel=2)
         ds = dataset if dataset is not None else load(cfg.data, family=cfg.family)
         self.dataset = ds = ds.with_checkpoints(*cfg.data_selection)
         self.family = get_family(cfg.family, seed=ds.split.get("seed", 0), split=ds.split.get("split", "random"))
