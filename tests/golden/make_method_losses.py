@@ -55,7 +55,8 @@ def compare(logs: dict, golden_dir: str) -> list[str]:
 if __name__ == "__main__":
     # --compare: today's code against every golden file (writes nothing); without it, write this machine's file
     if sys.argv[1:] not in ([], ["--compare"]):
-        sys.exit(f"make_method_losses: unknown arguments {sys.argv[1:]} (only --compare)")
+        print(f"make_method_losses: unknown arguments {sys.argv[1:]} (only --compare)", file=sys.stderr)
+        sys.exit(2)
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         data = collect("point-robot", "quick", out_dir=tmp, progress=False)
